@@ -1,0 +1,3 @@
+"""CLI: `rsclviz generate` (MuJoCo demonstrations -> LeRobot dataset)."""
+
+from rsclviz.cli.app import app  # noqa: F401

@@ -1,0 +1,1 @@
+"""MuJoCo simulation: arm, scene families, scripted experts, headless rendering, generation."""
