@@ -1,3 +1,135 @@
-"""CLI: embedding bundles (`bundle ...`) and the measures (`analyze`)."""
+"""CLI: embedding bundles (`bundle from-arrays`, `bundle info`) and the measures (`analyze`)."""
 
-from rsclviz.cli.app import app, bundle_app  # noqa: F401
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+
+from rsclviz.bundle import Bundle
+from rsclviz.cli.app import app, bundle_app
+from rsclviz.errors import RsclvizError
+
+
+def _load_npy(path: Path, what: str) -> np.ndarray:
+    if not path.exists():
+        raise RsclvizError(f"{path}: no such file (--{what})")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except ValueError as e:
+        raise RsclvizError(f"{path}: cannot read without unpickling ({e})") from None
+    except OSError as e:
+        raise RsclvizError(f"{path}: not a readable .npy file ({e})") from None
+    if not isinstance(arr, np.ndarray):
+        raise RsclvizError(f"{path}: expected a single .npy array for --{what}, got an .npz archive")
+    return arr
+
+
+def _frames_from_order(episode: np.ndarray) -> np.ndarray:
+    """0..T-1 within each episode, in order of appearance."""
+    frame = np.zeros(len(episode), dtype=np.int64)
+    for e in np.unique(episode):
+        rows = np.flatnonzero(episode == e)
+        frame[rows] = np.arange(len(rows))
+    return frame
+
+
+@bundle_app.command("from-arrays")
+def bundle_from_arrays(
+    embeddings: Annotated[Path, typer.Option(help="embeddings .npy, float [N, d]")],
+    states: Annotated[Path, typer.Option(help="proprioceptive states .npy, float [N, s]")],
+    episode: Annotated[Path, typer.Option(help="episode ids .npy, int [N]")],
+    out: Annotated[Path, typer.Option(help="output bundle (.npz)")],
+    frame: Annotated[Optional[Path], typer.Option(help="frame indices .npy, int [N] (default: order within episode)")] = None,
+    scene: Annotated[Optional[Path], typer.Option(help="scene family labels .npy, int or str [N]")] = None,
+    task: Annotated[Optional[Path], typer.Option(help="task strings .npy, str [N]")] = None,
+    group: Annotated[Optional[Path], typer.Option(help="phase-alignment groups .npy, int [N] (default: by task)")] = None,
+    meta: Annotated[Optional[str], typer.Option(help="JSON object (or @file.json) stored as provenance")] = None,
+    name: Annotated[Optional[str], typer.Option(help="display name in reports")] = None,
+) -> None:
+    """Assemble a validated embedding bundle from .npy arrays."""
+    ep = _load_npy(episode, "episode")
+    arrays = dict(embeddings=_load_npy(embeddings, "embeddings"), states=_load_npy(states, "states"),
+                  episode=ep,
+                  frame=_load_npy(frame, "frame") if frame else _frames_from_order(ep))
+    for key, path in (("scene", scene), ("task", task), ("group", group)):
+        if path is not None:
+            arrays[key] = _load_npy(path, key)
+    meta_obj: dict = {}
+    if meta:
+        text = Path(meta[1:]).read_text() if meta.startswith("@") else meta
+        try:
+            meta_obj = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise RsclvizError(f"--meta: not valid JSON ({e.msg})") from None
+        if not isinstance(meta_obj, dict):
+            raise RsclvizError("--meta: expected a JSON object")
+    meta_obj.setdefault("source", "arrays")
+    if name:
+        meta_obj["name"] = name
+    b = Bundle(**arrays, meta=meta_obj, source=str(out))
+    b.save(out)
+    typer.echo(f"wrote {out}: N={b.n}, d={b.embeddings.shape[1]}, s={b.states.shape[1]}, "
+               f"episodes={b.n_episodes}")
+
+
+@bundle_app.command("info")
+def bundle_info(path: Annotated[Path, typer.Argument(help="bundle (.npz)")]) -> None:
+    """Validate a bundle and print its shape, labels and provenance."""
+    b = Bundle.load(path)
+    typer.echo(f"{path}: N={b.n} samples, {b.n_episodes} episodes")
+    typer.echo(f"  embeddings [{b.n}, {b.embeddings.shape[1]}] float32, states [{b.n}, {b.states.shape[1]}] float32")
+    lengths = np.unique(b.episode, return_counts=True)[1]
+    typer.echo(f"  samples per episode: min {lengths.min()}, median {int(np.median(lengths))}, max {lengths.max()}")
+    if b.scene is not None:
+        typer.echo(f"  scenes: {sorted(map(str, np.unique(b.scene)))}")
+    if b.task is not None:
+        typer.echo(f"  tasks: {sorted(map(str, np.unique(b.task)))}")
+    typer.echo(f"  phase groups: {len(np.unique(b.groups))}")
+    typer.echo(f"  meta: {json.dumps(b.meta, sort_keys=True)}")
+
+
+@app.command("analyze")
+def analyze(
+    inputs: Annotated[list[Path], typer.Argument(help="embedding bundles (.npz)")],
+    out: Annotated[Path, typer.Option(help="output directory (report.json, report.md)")],
+    k_cknna: Annotated[int, typer.Option("--k-cknna", help="neighbours for CKNNA")] = 10,
+    k_knn: Annotated[int, typer.Option("--k-knn", help="neighbours for KNN accuracy")] = 5,
+    phases: Annotated[int, typer.Option(help="task-phase classes")] = 32,
+    knn_metric: Annotated[str, typer.Option(help="KNN distance: euclidean or cosine")] = "euclidean",
+    n_boot: Annotated[int, typer.Option(help="bootstrap resamples for intervals")] = 1000,
+    n_perm: Annotated[int, typer.Option(help="permutations for the CKNNA null")] = 200,
+    seed: Annotated[int, typer.Option(help="seed for bootstrap and permutations")] = 0,
+) -> None:
+    """Compute CKNNA, task-phase and scene KNN accuracy for each bundle; write a report."""
+    from rsclviz.progress import make_progress
+    from rsclviz.report import Protocol, build_report, render_markdown, write_report
+
+    if knn_metric not in ("euclidean", "cosine"):
+        raise RsclvizError(f"--knn-metric must be 'euclidean' or 'cosine', got {knn_metric!r}")
+    for name, v, lo in (("--k-cknna", k_cknna, 2), ("--k-knn", k_knn, 1), ("--phases", phases, 1),
+                        ("--n-boot", n_boot, 1), ("--n-perm", n_perm, 1)):
+        if v < lo:
+            raise RsclvizError(f"{name} must be >= {lo}, got {v}")
+    protocol = Protocol(k_cknna=k_cknna, k_knn=k_knn, n_phases=phases, knn_metric=knn_metric,
+                        n_boot=n_boot, n_perm=n_perm, seed=seed)
+    bundles = [Bundle.load(p) for p in inputs]  # validate everything before any work
+    for b in bundles:
+        b.require(k_cknna, "--k-cknna")
+        b.require(k_knn, "--k-knn")
+    stages_per = 5
+    with make_progress() as progress:
+        task = progress.add_task("analyze", total=stages_per * len(bundles), info="")
+
+        def status(msg: str) -> None:
+            progress.update(task, info=msg)
+            progress.advance(task)
+
+        report = build_report(bundles, protocol, status=status)
+        progress.update(task, completed=stages_per * len(bundles), info="done")
+    json_path, md_path = write_report(out, report)
+    typer.echo(render_markdown(report))
+    typer.echo(f"wrote {json_path} and {md_path}")

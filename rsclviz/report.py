@@ -1,0 +1,214 @@
+"""Report assembly: every measure for every representation, as JSON and as the paper's table.
+
+`measure_bundle` computes, for one bundle (CKNNA against the bundle's own states):
+- CKNNA with all neighbours and with same-episode neighbours excluded, each with its permutation
+  null (whole equal-length episodes permuted when possible, else samples), plus mutual-kNN and
+  unbiased linear CKA for context;
+- task-phase KNN accuracy (DTW phase labels from the states, neighbours from other episodes of
+  the same group) and scene KNN accuracy (neighbours from other episodes), with 95% episode
+  bootstrap intervals and chance levels.
+`build_report` collects several bundles with the protocol; `render_markdown` draws the table;
+`write_report` writes both atomically. Figures and the viewer plug in on top of the same dict.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from rsclviz import __version__
+from rsclviz.bundle import Bundle
+from rsclviz.errors import RsclvizError
+from rsclviz.io import write_json, write_text
+from rsclviz.metrics.cknna import cka, cknna_from_graphs, mutual_knn_from_graphs, null_from_graphs
+from rsclviz.metrics.knn import knn_accuracy
+from rsclviz.metrics.neighbors import knn_graph
+from rsclviz.metrics.phase import phase_labels
+
+SCHEMA = "rsclviz.report/1"
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """The exact parameters of the measures (saved in every report)."""
+
+    k_cknna: int = 10
+    k_knn: int = 5
+    n_phases: int = 32
+    knn_metric: str = "euclidean"
+    n_boot: int = 1000
+    n_perm: int = 200
+    seed: int = 0
+
+
+def _null_mode(episode: np.ndarray) -> str:
+    _, counts = np.unique(episode, return_counts=True)
+    _, reps = np.unique(counts, return_counts=True)
+    return "episode" if np.any(reps >= 2) else "sample"
+
+
+def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol) -> dict:
+    k = p.k_cknna
+    out: dict[str, Any] = {"k": k}
+    mode = _null_mode(episode)
+    for label, excl in (("all", None), ("cross_episode", episode)):
+        ga = knn_graph(a, k, "cosine", exclude=excl)
+        gb = knn_graph(b, k, "cosine", exclude=excl)
+        res = cknna_from_graphs(ga, gb, excluded=excl is not None)
+        entry = {"value": res.value, "ties_embeddings": res.ties_a, "ties_states": res.ties_b}
+        if excl is None or mode == "episode":
+            null = null_from_graphs(ga, gb, episode, n_perm=p.n_perm, mode=mode, seed=p.seed)
+            entry["null"] = {"mean": null.null_mean, "std": null.null_std, "p_value": null.p_value,
+                             "n_perm": null.n_perm, "mode": null.mode}
+        if excl is None:
+            out.update(entry)  # the headline value: the paper's (Huh et al.) definition
+            out["mutual_knn"] = mutual_knn_from_graphs(ga, gb)
+        else:
+            out["cross_episode"] = entry
+    out["cka"] = cka(a, b)
+    return out
+
+
+def measure_bundle(bundle: Bundle, protocol: Protocol = Protocol(),
+                   status: Callable[[str], None] | None = None) -> dict:
+    """All measures for one bundle (see module doc); raises RsclvizError on unusable input."""
+    say = status or (lambda _msg: None)
+    p = protocol
+    bundle.require(p.k_cknna, "k-cknna")
+    bundle.require(p.k_knn, "k-knn")
+    if bundle.n_episodes < 2:
+        raise RsclvizError(f"{bundle.source or bundle.name}: KNN accuracy needs at least 2 episodes "
+                           f"(found {bundle.n_episodes})")
+    try:
+        say("CKNNA")
+        ck = _cknna_block(bundle.embeddings, bundle.states, bundle.episode, p)
+        say("task phases (DTW)")
+        groups = bundle.groups
+        phases = phase_labels(bundle.states, bundle.episode, groups, p.n_phases)
+        say("phase KNN")
+        pa = knn_accuracy(bundle.embeddings, phases.labels, bundle.episode, k=p.k_knn,
+                          metric=p.knn_metric, within=groups, n_boot=p.n_boot, seed=p.seed)
+        sa = None
+        if bundle.scene is not None:
+            say("scene KNN")
+            sa = knn_accuracy(bundle.embeddings, bundle.scene, bundle.episode, k=p.k_knn,
+                              metric=p.knn_metric, n_boot=p.n_boot, seed=p.seed)
+    except ValueError as e:  # measure-level input problems (too few candidates, ...)
+        if isinstance(e, RsclvizError):
+            raise
+        raise RsclvizError(f"{bundle.source or bundle.name}: {e}") from None
+    return {
+        "name": bundle.name,
+        "source": bundle.source,
+        "meta": bundle.meta,
+        "n_samples": bundle.n,
+        "n_episodes": bundle.n_episodes,
+        "n_groups": int(len(np.unique(groups))),
+        "embedding_dim": int(bundle.embeddings.shape[1]),
+        "state_dim": int(bundle.states.shape[1]),
+        "cknna": ck,
+        "phase_accuracy": pa.to_dict(),
+        "scene_accuracy": None if sa is None else sa.to_dict(),
+        "phase_reference_episodes": {str(k): v for k, v in phases.reference.items()},
+    }
+
+
+def build_report(bundles: list[Bundle], protocol: Protocol = Protocol(),
+                 status: Callable[[str], None] | None = None) -> dict:
+    """Report dict for several bundles (names made unique in input order)."""
+    names: dict[str, int] = {}
+    rows = []
+    for b in bundles:
+        row = measure_bundle(b, protocol, status=(lambda m, n=b.name: status(f"{n}: {m}")) if status else None)
+        base = row["name"]
+        names[base] = names.get(base, 0) + 1
+        if names[base] > 1:
+            row["name"] = f"{base} ({names[base]})"
+        rows.append(row)
+    return {
+        "schema": SCHEMA,
+        "rsclviz_version": __version__,
+        "protocol": {
+            **asdict(protocol),
+            "cknna": "Huh et al. 2024 definition: L2-normalised rows, linear kernels, directed top-k "
+                     "masks (self excluded), unbiased HSIC, +1e-6; 'cross_episode' excludes "
+                     "same-episode neighbours",
+            "phase_labels": "per group: medoid episode by summed DTW (tslearn) on min-max "
+                            "normalised states; mean aligned reference index / (T_ref-1), "
+                            "n_phases equal bins",
+            "knn": "neighbours from other episodes only (phase: same group only); majority vote, "
+                   "ties to the nearer neighbour; 95% percentile bootstrap over episodes",
+        },
+        "representations": rows,
+    }
+
+
+def _fmt_acc(entry: dict | None) -> str:
+    if not entry:
+        return "n/a"
+    lo, hi = entry["ci95"]
+    return f"{100 * entry['value']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def render_markdown(report: dict) -> str:
+    """The paper-layout table: rows = representations; scene acc., task-progress acc., CKNNA."""
+    p = report["protocol"]
+    lines = [
+        "# rsclviz representation report",
+        "",
+        f"KNN k={p['k_knn']} ({p['knn_metric']}, cross-episode), {p['n_phases']} task phases, "
+        f"CKNNA k={p['k_cknna']} against each bundle's states; 95% bootstrap intervals over "
+        f"episodes ({p['n_boot']} resamples), CKNNA null from {p['n_perm']} permutations.",
+        "",
+        "| Representation | N | Scene acc. (%) | Task-progress acc. (%) | CKNNA | CKNNA cross-episode | CKNNA null (p) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in report["representations"]:
+        c = r["cknna"]
+        null = c.get("null")
+        null_s = f"{_fmt(null['mean'])} (p={null['p_value']:.3f}, {null['mode']})" if null else "n/a"
+        lines.append(
+            f"| {r['name']} | {r['n_samples']} | {_fmt_acc(r['scene_accuracy'])} | "
+            f"{_fmt_acc(r['phase_accuracy'])} | {_fmt(c['value'])} | "
+            f"{_fmt(c['cross_episode']['value'])} | {null_s} |")
+    lines += ["", "Chance levels (majority label of the same candidate pool):", ""]
+    for r in report["representations"]:
+        sc = r["scene_accuracy"]
+        scene_chance = "n/a" if not sc else f"{100 * sc['chance']:.1f}%"
+        lines.append(f"- {r['name']}: scene {scene_chance}, "
+                     f"task progress {100 * r['phase_accuracy']['chance']:.1f}%; "
+                     f"ties at the k-th neighbour: {r['cknna']['ties_embeddings']} (embeddings), "
+                     f"{r['cknna']['ties_states']} (states)")
+    return "\n".join(lines) + "\n"
+
+
+def _json_safe(x: Any) -> Any:
+    """NaN/inf -> None and numpy scalars -> Python, so the JSON is strict."""
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_report(out_dir: str | os.PathLike, report: dict) -> tuple[Path, Path]:
+    """Write report.json and report.md into out_dir (each atomically)."""
+    out = Path(out_dir)
+    text = render_markdown(report)  # render first: a failure here writes nothing
+    safe = _json_safe(report)
+    write_json(out / "report.json", safe)
+    write_text(out / "report.md", text)
+    return out / "report.json", out / "report.md"
