@@ -1,0 +1,60 @@
+"""Camera frames in parquet: PNG bytes in LeRobot's `struct<bytes: binary, path: string>` column."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+from PIL import Image
+
+from rsclviz.errors import RsclvizError
+
+# zlib level 1: lossless like any PNG, ~2x faster to write than the default level 6 and only a
+# few percent larger on rendered frames.
+PNG_COMPRESS_LEVEL = 1
+
+
+def encode_png(frame: np.ndarray) -> bytes:
+    """uint8 [H, W, 3] -> PNG bytes."""
+    buf = io.BytesIO()
+    Image.fromarray(frame, mode="RGB").save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
+    return buf.getvalue()
+
+
+def image_column(frames: np.ndarray) -> pa.StructArray:
+    """uint8 [T, H, W, 3] -> the struct column LeRobot reads (bytes set, path null: embedded)."""
+    data = pa.array([encode_png(f) for f in frames], type=pa.binary())
+    paths = pa.nulls(len(frames), type=pa.string())
+    return pa.StructArray.from_arrays([data, paths], names=["bytes", "path"])
+
+
+def decode_image(data: bytes | None, path: str | None, root: Path, where: str) -> np.ndarray:
+    """PNG/JPEG bytes (or, when bytes are null, a file relative to `root`) -> uint8 [H, W, 3].
+
+    `where` names the parquet file and row for error messages.
+    """
+    if data is None and not path:
+        raise RsclvizError(f"{where}: image has neither bytes nor path")
+    try:
+        img = Image.open(io.BytesIO(data) if data is not None else root / str(path))
+        if img.mode != "RGB":
+            img = img.convert("RGB")
+        return np.asarray(img)
+    except (OSError, ValueError) as e:  # PIL: UnidentifiedImageError is an OSError
+        raise RsclvizError(f"{where}: cannot decode image ({e})") from None
+
+
+def decode_image_column(column: pa.Array | pa.ChunkedArray, root: Path, where: str) -> np.ndarray:
+    """An image struct column of T rows -> uint8 [T, H, W, 3]."""
+    rows: list[dict[str, Any]] = column.to_pylist()
+    frames = [decode_image(r["bytes"] if r else None, r.get("path") if r else None, root,
+                           f"{where} row {i}") for i, r in enumerate(rows)]
+    if not frames:
+        return np.zeros((0, 0, 0, 3), np.uint8)
+    shapes = {f.shape for f in frames}
+    if len(shapes) != 1:
+        raise RsclvizError(f"{where}: images of one camera have different sizes {sorted(shapes)}")
+    return np.stack(frames)
