@@ -74,16 +74,21 @@ def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol)
     return out
 
 
+def check_measurable(bundle: Bundle, protocol: Protocol) -> None:
+    """Fail fast (RsclvizError) on bundles the measures cannot use, before any work starts."""
+    bundle.require(protocol.k_cknna, "--k-cknna")
+    bundle.require(protocol.k_knn, "--k-knn")
+    if bundle.n_episodes < 2:
+        raise RsclvizError(f"{bundle.source or bundle.name}: KNN accuracy needs at least 2 episodes "
+                           f"(found {bundle.n_episodes})")
+
+
 def measure_bundle(bundle: Bundle, protocol: Protocol = Protocol(),
                    status: Callable[[str], None] | None = None) -> dict:
     """All measures for one bundle (see module doc); raises RsclvizError on unusable input."""
     say = status or (lambda _msg: None)
     p = protocol
-    bundle.require(p.k_cknna, "k-cknna")
-    bundle.require(p.k_knn, "k-knn")
-    if bundle.n_episodes < 2:
-        raise RsclvizError(f"{bundle.source or bundle.name}: KNN accuracy needs at least 2 episodes "
-                           f"(found {bundle.n_episodes})")
+    check_measurable(bundle, p)
     try:
         say("CKNNA")
         ck = _cknna_block(bundle.embeddings, bundle.states, bundle.episode, p)

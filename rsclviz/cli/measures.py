@@ -106,7 +106,7 @@ def analyze(
 ) -> None:
     """Compute CKNNA, task-phase and scene KNN accuracy for each bundle; write a report."""
     from rsclviz.progress import make_progress
-    from rsclviz.report import Protocol, build_report, render_markdown, write_report
+    from rsclviz.report import Protocol, build_report, check_measurable, render_markdown, write_report
 
     if knn_metric not in ("euclidean", "cosine"):
         raise RsclvizError(f"--knn-metric must be 'euclidean' or 'cosine', got {knn_metric!r}")
@@ -118,8 +118,7 @@ def analyze(
                         n_boot=n_boot, n_perm=n_perm, seed=seed)
     bundles = [Bundle.load(p) for p in inputs]  # validate everything before any work
     for b in bundles:
-        b.require(k_cknna, "--k-cknna")
-        b.require(k_knn, "--k-knn")
+        check_measurable(b, protocol)
     stages_per = 5
     with make_progress() as progress:
         task = progress.add_task("analyze", total=stages_per * len(bundles), info="")

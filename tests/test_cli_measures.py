@@ -1,0 +1,107 @@
+import json
+
+import numpy as np
+import pytest
+
+from rsclviz.cli import main
+
+
+def write_arrays(d, n_ep=12, t=10, seed=0, nan=False):
+    rng = np.random.default_rng(seed)
+    n = n_ep * t
+    tt = np.tile(np.linspace(0, 1, t), n_ep)
+    states = np.stack([tt, np.sin(2 * tt), tt ** 2], 1) + 0.02 * rng.normal(size=(n, 3))
+    scene = np.repeat(np.arange(n_ep) % 3, t)
+    emb = np.concatenate([states @ rng.normal(size=(3, 8)), np.eye(3)[scene]], 1) + 0.1 * rng.normal(size=(n, 11))
+    if nan:
+        emb[5, 2] = np.nan
+    paths = {}
+    for k, v in dict(embeddings=emb.astype(np.float32), states=states.astype(np.float32),
+                     episode=np.repeat(np.arange(n_ep), t), scene=scene).items():
+        paths[k] = d / f"{k}.npy"
+        np.save(paths[k], v)
+    return paths
+
+
+def make_bundle(tmp_path, name="b.npz", **kw):
+    p = write_arrays(tmp_path, **kw)
+    out = tmp_path / name
+    rc = main(["bundle", "from-arrays", "--embeddings", str(p["embeddings"]), "--states", str(p["states"]),
+               "--episode", str(p["episode"]), "--scene", str(p["scene"]), "--out", str(out),
+               "--meta", '{"layer": "adapter"}'])
+    return rc, out
+
+
+def test_from_arrays_and_analyze_write_the_report(tmp_path, capsys):
+    rc, bundle = make_bundle(tmp_path)
+    assert rc == 0 and bundle.exists()
+    out = tmp_path / "rep"
+    rc = main(["analyze", str(bundle), str(bundle), "--out", str(out), "--n-perm", "20", "--n-boot", "100"])
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["protocol"]["k_cknna"] == 10 and rep["protocol"]["n_phases"] == 32
+    r0, r1 = rep["representations"]
+    assert r0["name"] == "b" and r1["name"] == "b (2)"
+    for key in ("value", "k"):
+        assert key in r0["cknna"]
+    for m in ("phase_accuracy", "scene_accuracy"):
+        assert set(r0[m]) >= {"value", "ci95", "chance"}
+        assert r0[m]["ci95"][0] <= r0[m]["value"] <= r0[m]["ci95"][1]
+    assert r0["n_samples"] == 120 and r0["n_episodes"] == 12
+    assert r0["meta"]["layer"] == "adapter"
+    assert "| b |" in (out / "report.md").read_text()
+    # deterministic: the same inputs give the same report
+    out2 = tmp_path / "rep2"
+    assert main(["analyze", str(bundle), str(bundle), "--out", str(out2), "--n-perm", "20", "--n-boot", "100"]) == 0
+    assert (out2 / "report.json").read_text().replace("rep2", "rep") == (out / "report.json").read_text()
+
+
+def one_error_line(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rsclviz: error:"), err
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def test_nan_input_is_one_line_exit_2_and_no_file(tmp_path, capsys):
+    rc, out = make_bundle(tmp_path, nan=True)
+    assert rc == 2 and not out.exists()
+    assert "'embeddings'" in one_error_line(capsys)
+
+
+@pytest.mark.parametrize("args_fn,needle", [
+    (lambda b, t: ["analyze", str(b), "--out", str(t / "r"), "--k-cknna", "200"], "too few"),
+    (lambda b, t: ["analyze", str(t / "missing.npz"), "--out", str(t / "r")], "no such file"),
+    (lambda b, t: ["analyze", str(b), "--out", str(t / "r"), "--knn-metric", "manhattan"], "--knn-metric"),
+])
+def test_analyze_bad_input(tmp_path, capsys, args_fn, needle):
+    rc, b = make_bundle(tmp_path)
+    capsys.readouterr()
+    assert main(args_fn(b, tmp_path)) == 2
+    assert needle in one_error_line(capsys)
+    assert not (tmp_path / "r").exists()
+
+
+def test_single_episode_and_unknown_keys_and_mismatch(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    base = dict(embeddings=rng.normal(size=(30, 4)).astype(np.float32),
+                states=rng.normal(size=(30, 3)).astype(np.float32),
+                episode=np.zeros(30, dtype=np.int64), frame=np.arange(30))
+    np.savez(tmp_path / "one.npz", **base)
+    assert main(["analyze", str(tmp_path / "one.npz"), "--out", str(tmp_path / "r")]) == 2
+    assert "at least 2 episodes" in one_error_line(capsys)
+    np.savez(tmp_path / "unk.npz", **base, colour=np.zeros(30))
+    assert main(["analyze", str(tmp_path / "unk.npz"), "--out", str(tmp_path / "r")]) == 2
+    assert "unknown key" in one_error_line(capsys)
+    np.savez(tmp_path / "mis.npz", **{**base, "states": base["states"][:20]})
+    assert main(["analyze", str(tmp_path / "mis.npz"), "--out", str(tmp_path / "r")]) == 2
+    assert "'states': has 20 rows" in one_error_line(capsys)
+    assert not (tmp_path / "r").exists()
+
+
+def test_bundle_info(tmp_path, capsys):
+    _, b = make_bundle(tmp_path)
+    capsys.readouterr()
+    assert main(["bundle", "info", str(b)]) == 0
+    out = capsys.readouterr().out
+    assert "N=120 samples, 12 episodes" in out and '"layer": "adapter"' in out
