@@ -6,7 +6,7 @@ Run it with the Python of a separate venv that has lerobot (never a dependency o
     HF_HUB_OFFLINE=1 /tmp/lerobot-venv/bin/python tests/lerobot_check.py DIR [--make]
 
 `--make` first writes a small synthetic dataset at DIR with rsclviz (3 episodes, 2 cameras,
-32x32). The script then opens DIR with `LeRobotDataset(repo_id="local/x", root=DIR)` and with
+32x32; `--files-mb 0.02` splits it into one data file per episode). The script then opens DIR with `LeRobotDataset(repo_id="local/x", root=DIR)` and with
 rsclviz's reader, and verifies for every frame that LeRobot returns the same episode/frame/global
 index, timestamp, task string, numeric features (exactly) and camera images (float32 [3, H, W]
 in [0, 1], equal to rsclviz's uint8 / 255); then an episode subset, `delta_timestamps` (which
@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # rsclviz from this checkout
 
 
-def make_dataset(root: Path) -> None:
+def make_dataset(root: Path, files_mb: float) -> None:
     from rsclviz.datasets import Episode, write_dataset
 
     rng = np.random.default_rng(0)
@@ -44,7 +44,7 @@ def make_dataset(root: Path) -> None:
                 meta={"family": "G1", "variant": i, "success": bool(i % 2)})
 
     write_dataset(root, episodes(), fps=20, feature_names={"observation.state": state_names},
-                  progress=False, overwrite=True)
+                  progress=False, overwrite=True, data_files_size_in_mb=files_mb)
 
 
 def fail(msg: str) -> None:
@@ -63,8 +63,10 @@ def check(root: Path) -> None:
         print("note: HF_HUB_OFFLINE is not 1; a broken dataset would make lerobot try the hub")
     ours = open_dataset(root)
     ds = LeRobotDataset(repo_id="local/x", root=root)
+    n_files = len(list((root / "data").rglob("*.parquet")))
     print(f"lerobot {lerobot.__version__}, torch {torch.__version__}; dataset {root} "
-          f"({ours.version}, {ours.num_episodes} episodes, {ours.num_frames} frames)")
+          f"({ours.version}, {ours.num_episodes} episodes, {ours.num_frames} frames, "
+          f"{n_files} data files)")
     if len(ds) != ours.num_frames or ds.num_episodes != ours.num_episodes:
         fail(f"lerobot has {len(ds)} frames / {ds.num_episodes} episodes, rsclviz "
              f"{ours.num_frames} / {ours.num_episodes}")
@@ -75,7 +77,7 @@ def check(root: Path) -> None:
     if sorted(ds.meta.camera_keys) != sorted(cam_keys.values()):
         fail(f"camera keys differ: {ds.meta.camera_keys} vs {sorted(cam_keys.values())}")
 
-    n, max_img_err = 0, 0.0
+    n, max_img_err, cast = 0, 0.0, set()
     for frame in ours.iter_frames():
         item = ds[n]
         for key in ("episode_index", "frame_index", "index"):
@@ -86,10 +88,16 @@ def check(root: Path) -> None:
         if item["task"] != frame["task"]:
             fail(f"frame {n}: task {item['task']!r} != {frame['task']!r}")
         for key in ours.feature_keys:
-            got = item[key].numpy()
-            if got.dtype != frame[key].dtype or not np.array_equal(got, frame[key]):
+            got, want = item[key].numpy(), np.asarray(frame[key])
+            if got.dtype != want.dtype:
+                # lerobot's hf_transform_to_torch makes every float torch's default float32
+                if not (got.dtype == np.float32 and want.dtype.kind == "f"):
+                    fail(f"frame {n}: {key} is {got.dtype}, stored {want.dtype}")
+                cast.add(f"{key} ({want.dtype})")
+                want = want.astype(got.dtype)
+            if got.shape != want.shape or not np.array_equal(got, want):
                 fail(f"frame {n}: {key} differs ({got.dtype} {got.shape} vs "
-                     f"{frame[key].dtype} {frame[key].shape})")
+                     f"{want.dtype} {want.shape})")
         for cam, key in cam_keys.items():
             img = item[key]
             want = torch.from_numpy(frame["images"][cam]).permute(2, 0, 1).float() / 255
@@ -106,6 +114,8 @@ def check(root: Path) -> None:
         fail(f"images differ from rsclviz uint8/255 by up to {max_img_err}")
     print(f"ok: all {n} frames: episode/frame/global index, timestamp, task string, "
           f"{len(ours.feature_keys)} numeric features exact ({', '.join(ours.feature_keys)})")
+    if cast:
+        print(f"note: lerobot returns float32 for {', '.join(sorted(cast))}; equal after the cast")
     print(f"ok: {len(cam_keys)} cameras float32 [3, H, W] in [0, 1], max |lerobot - ours/255| = "
           f"{max_img_err:g} ({', '.join(f'{c} {ours.camera_resolution(c)}' for c in cam_keys)})")
     print(f"ok: tasks {lr_tasks}")
@@ -150,9 +160,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("root", type=Path)
     parser.add_argument("--make", action="store_true", help="first write a synthetic dataset")
+    parser.add_argument("--files-mb", type=float, default=100,
+                        help="with --make: data file size limit (e.g. 0.02 -> one file per episode)")
     args = parser.parse_args()
     if args.make:
-        make_dataset(args.root)
+        make_dataset(args.root, args.files_mb)
     check(args.root)
 
 

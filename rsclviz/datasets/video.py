@@ -37,7 +37,8 @@ def decode_frames(path: Path, n_frames: int, fps: float, start_s: float = 0.0) -
     except _NoStream:
         raise RsclvizError(f"{path}: no video stream") from None
     except (av.error.FFmpegError, OSError) as e:
-        raise RsclvizError(f"{path}: cannot decode video ({e})") from None
+        reason = getattr(e, "strerror", None) or str(e)  # str(e) repeats the file name
+        raise RsclvizError(f"{path}: cannot decode video ({reason})") from None
     got = sum(f is not None for f in frames)
     if got != n_frames:
         raise RsclvizError(f"{path}: decoded {got} of {n_frames} frames from t={start_s:g}s")
