@@ -139,16 +139,15 @@ class _Writer:
         self.accumulators: dict[str, NumericAccumulator | ImageAccumulator] = {}
         self.num_frames = 0
         self.chunk_index, self.file_index = 0, 0
-        self.file_bytes = 0.0
-        self.file_episodes = 0
+        self.file_bytes = 0.0  # arrow size of the episodes in the current data file
         self.pq_writer: pq.ParquetWriter | None = None
 
     # -- per episode -------------------------------------------------------------------------
     def add(self, ep: Episode) -> None:
         k = len(self.episode_rows)
-        where = f"{self.root}: episode {ep.index}"
         if not isinstance(ep, Episode):
             raise RsclvizError(f"{self.root}: item {k} is a {type(ep).__name__}, not an Episode")
+        where = f"{self.root}: episode {ep.index}"
         if ep.index != k:
             raise RsclvizError(f"{where}: episode indices must be 0..E-1 in order, expected {k}")
         try:

@@ -62,6 +62,9 @@ def open_dataset(path: str | os.PathLike) -> "Dataset":
     for key in ("fps", "features"):
         if key not in info:
             raise RsclvizError(f"{root / INFO_PATH}: missing {key!r}")
+    fps = info["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+        raise RsclvizError(f"{root / INFO_PATH}: fps must be a positive number, got {fps!r}")
     if not isinstance(info["features"], dict) or not all(
             isinstance(s, dict) and "dtype" in s and "shape" in s for s in info["features"].values()):
         raise RsclvizError(f"{root / INFO_PATH}: 'features' must map keys to {{dtype, shape}}")
@@ -77,7 +80,7 @@ def open_dataset(path: str | os.PathLike) -> "Dataset":
 
 
 class Dataset:
-    """A opened LeRobot dataset; see the module docstring. Episodes are addressed by index."""
+    """An opened LeRobot dataset; see the module docstring. Episodes are addressed by index."""
 
     def __init__(self, root: Path, version: str, info: dict[str, Any], layout: Layout):
         self.root = root
@@ -166,8 +169,10 @@ class Dataset:
 
     def iter_frames(self, episodes: list[int] | None = None, images: bool = True,
                     cameras: list[str] | None = None) -> Iterator[dict[str, Any]]:
-        """Per frame: {episode_index, frame_index, index, timestamp, task, <feature keys>...,
-        "images": {camera: uint8 [H, W, 3]}}; one episode is decoded at a time."""
+        """Per frame: {episode_index, frame_index, index (global), timestamp (frame_index / fps),
+        task, <feature keys>: [D] or scalar, "images": {camera: uint8 [H, W, 3]}}.
+
+        One episode is decoded at a time; `images=False` skips all image decoding."""
         for i in (self.episode_indices if episodes is None else episodes):
             loc = self._loc(i)
             features, frames, task_index = self._read_episode(loc, images, cameras)
