@@ -82,7 +82,7 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"  (+ standard columns: {', '.join(s['standard_columns'])})")
     lines.append(f"cameras ({len(s['cameras'])})")
     for c in s["cameras"]:
-        where = "PNG in parquet" if c["storage"] == "image" else "mp4"
+        where = "bytes in parquet" if c["storage"] == "image" else "mp4"
         lines.append(f"  {c['name']:<{width}}  {c['height']}x{c['width']} (HxW)  {c['storage']}, "
                      f"{where}  [{c['key']}]")
     lines.append(f"tasks ({len(s['tasks'])})")
