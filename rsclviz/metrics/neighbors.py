@@ -8,9 +8,9 @@ ranking that a dense reference would produce, (2) a fixed tie rule, since idle r
 identical proprioceptive states, and (3) no N x N matrix, for N in the 10^5 range.
 
 How it works, for rows X [N, d]:
-1. Candidates. Scores are computed in float32 with torch matmuls over square tiles (i-block,
-   j-block) with j >= i only: the score matrix is symmetric, so one tile product serves the rows
-   of block i and, transposed, the rows of block j. Each row keeps a running top-P (P = k + m)
+1. Candidates. Scores are computed in float32 with torch matmuls over square tiles (I, J),
+   J >= I only: the score matrix is symmetric, so one tile product serves the rows of block I
+   (along its rows) and of block J (along its columns). Each row keeps a running top-P (P = k + m)
    by float32 score. A float32 score differs from the float64 one by at most `delta` (a rigorous
    rounding bound, see `_float32_error_bound`), so every column whose exact score can reach the
    top k has a float32 score >= (k-th float32 score - 2 delta). If the P-th kept score is below
@@ -132,8 +132,8 @@ def knn_graph(
              (e.g. episode ids: cross-episode neighbours only).
     restrict [N] labels, optional: j is a neighbour of i only when restrict[i] == restrict[j]
              (e.g. task groups).
-    block    tile size of the float32 candidate search (default: 2048); the result does not
-             depend on it.
+    block    rows per block of the float32 candidate search (default: ~N/8, 512..4096); the result does
+             not depend on it.
     prepared x is already prepared for `metric` (see `prepare`).
     """
     if metric not in METRICS:
@@ -146,7 +146,7 @@ def knn_graph(
     rs = None if restrict is None else np.asarray(restrict)
     _check_enough_candidates(n, k, ex, rs)
 
-    block = int(block or 2048)
+    block = int(block or _default_block(n))
     if block < 1:
         raise ValueError("block must be >= 1")
     p = min(n - 1, k + max(k, 16))
@@ -199,61 +199,119 @@ def _float32_scores(a: torch.Tensor, b: torch.Tensor, b_sq: torch.Tensor | None)
 
 
 def _mask_tile(s: torch.Tensor, i0: int, j0: int, ex, rs) -> None:
-    """Set inadmissible entries of a score tile to -inf in place (self, same-exclude, other-restrict)."""
+    """Set inadmissible entries of a score tile (rows i0.., columns j0..) to -inf in place:
+    self, same `ex` label, other `rs` label."""
     bi, bj = s.shape
-    if i0 == j0:
-        s.fill_diagonal_(float("-inf"))
+    if j0 <= i0 < j0 + bj:
+        s[:, i0 - j0:i0 - j0 + bi].fill_diagonal_(float("-inf"))
     for labels, same_is_bad in ((ex, True), (rs, False)):
         if labels is None:
             continue
         li, lj = labels[i0:i0 + bi], labels[j0:j0 + bj]
         if same_is_bad and np.intersect1d(li, lj).size == 0:
-            continue  # fast path: blocks share no episode
+            continue  # fast path: the blocks share no episode
         eq = torch.from_numpy(li[:, None] == lj[None, :])
         s.masked_fill_(eq if same_is_bad else ~eq, float("-inf"))
 
 
-def _merge(best_v, best_i, new_v, new_i, p):
-    """Keep the top p of the union of two candidate lists (rows aligned)."""
-    v = torch.cat([best_v, new_v], dim=1)
-    i = torch.cat([best_i, new_i], dim=1)
-    top_v, pos = torch.topk(v, p, dim=1)
-    return top_v, torch.gather(i, 1, pos)
+GROUP = 32  # group size of the max-filter in _top_p
+
+
+def _top_p(s: torch.Tensor, p: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Top-p values and column indices of each row of s [R, L] (a true top-p multiset, any order).
+
+    torch.topk costs ~1-12 ns per element on this kind of CPU (worse for short rows), while a
+    max over contiguous groups of 32 costs ~0.2 ns: the top p elements lie in the p groups with
+    the largest maxima (also with ties), so only those p * 32 entries go through topk.
+    """
+    r, length = s.shape
+    p = min(p, length)
+    n_groups = length // GROUP
+    if n_groups < 2 * p:
+        return torch.topk(s, p, dim=1)
+    full = n_groups * GROUP
+    gmax = s[:, :full].reshape(r, n_groups, GROUP).amax(dim=2)
+    top_groups = torch.topk(gmax, p, dim=1).indices  # [R, p]
+    cols = (top_groups[:, :, None] * GROUP + torch.arange(GROUP)).reshape(r, p * GROUP)
+    if full < length:  # the ragged tail is always a candidate
+        cols = torch.cat([cols, torch.arange(full, length).expand(r, -1)], dim=1)
+    v, pos = torch.topk(torch.gather(s, 1, cols), p, dim=1)
+    return v, torch.gather(cols, 1, pos)
+
+
+def _top_p_columns(s: torch.Tensor, p: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Top-p values and ROW indices of each column of s [R, L], as [L, p] tensors.
+
+    Same group-max filter as `_top_p`, taken along dim 0 (a vectorised reduction over rows), so
+    only a 1/32-size array and the surviving p * 32 entries per column are ever transposed.
+    """
+    r, length = s.shape
+    p = min(p, r)
+    n_groups = r // GROUP
+    if n_groups < 2 * p:
+        return _top_p(s.T.contiguous(), p)
+    full = n_groups * GROUP
+    gmax = s[:full].reshape(n_groups, GROUP, length).amax(dim=1)  # [G, L]
+    top_groups = torch.topk(gmax.T.contiguous(), p, dim=1).indices  # [L, p]
+    rows = (top_groups[:, :, None] * GROUP + torch.arange(GROUP)).reshape(length, p * GROUP)
+    if full < r:
+        rows = torch.cat([rows, torch.arange(full, r).expand(length, -1)], dim=1)
+    vals = torch.gather(s, 0, rows.T.contiguous()).T  # [L, p * GROUP]
+    v, pos = torch.topk(vals, p, dim=1)
+    return v, torch.gather(rows, 1, pos)
+
+
+def _default_block(n: int) -> int:
+    """Tile side: ~N/8 (diagonal tiles, computed whole, then waste ~1/16 of the work), 512..4096."""
+    return int(min(4096, max(512, 1 << int(np.log2(max(1, n // 8))))))
 
 
 def _candidate_search(xp, p, metric, ex, rs, block):
-    """Running top-p float32 candidates of every row over symmetric tiles (see module doc)."""
+    """Running top-p float32 candidates of every row (see module doc, step 1).
+
+    The score matrix is symmetric, so it is computed in square tiles (I, J) with J >= I only:
+    each off-diagonal tile serves the rows of block I (top-p along its rows) and the rows of
+    block J (top-p along its columns). Partial lists are kept per block and merged lazily.
+    """
     n = xp.shape[0]
     x32 = torch.from_numpy(xp.astype(np.float32))
     sq = (x32 * x32).sum(dim=1) if metric == "euclidean" else None
-    best_v = torch.full((n, p), float("-inf"))
-    best_i = torch.zeros((n, p), dtype=torch.int64)
     starts = list(range(0, n, block))
-    for i0 in starts:
-        a = x32[i0:i0 + block]
-        bi = a.shape[0]
-        for j0 in starts:
-            if j0 < i0:
-                continue
-            b = x32[j0:j0 + block]
-            bj = b.shape[0]
-            s = _float32_scores(a, b, None if sq is None else sq[j0:j0 + bj])
+    pending: dict[int, list] = {i0: [] for i0 in starts}  # block start -> [(values, indices)]
+    max_chunks = 8
+
+    def reduce(chunks):
+        v = torch.cat([c[0] for c in chunks], dim=1)
+        i = torch.cat([c[1] for c in chunks], dim=1)
+        if v.shape[1] < p:  # pad so every row has p entries
+            pad = p - v.shape[1]
+            v = torch.cat([v, torch.full((v.shape[0], pad), float("-inf"))], dim=1)
+            i = torch.cat([i, torch.zeros((i.shape[0], pad), dtype=torch.int64)], dim=1)
+        top_v, pos = torch.topk(v, p, dim=1)
+        return top_v, torch.gather(i, 1, pos)
+
+    def add(j0, v, idx):
+        chunks = pending[j0]
+        chunks.append((v, idx))
+        if len(chunks) >= max_chunks:
+            pending[j0] = [reduce(chunks)]
+
+    for a, i0 in enumerate(starts):
+        xi = x32[i0:i0 + block]
+        for j0 in starts[a:]:
+            s = _float32_scores(xi, x32[j0:j0 + block], None if sq is None else sq[j0:j0 + block])
             _mask_tile(s, i0, j0, ex, rs)
-            # rows of block i
-            kk = min(p, bj)
-            v, idx = torch.topk(s, kk, dim=1)
-            best_v[i0:i0 + bi], best_i[i0:i0 + bi] = _merge(
-                best_v[i0:i0 + bi], best_i[i0:i0 + bi], v, idx + j0, p)
+            v, idx = _top_p(s, p)
+            add(i0, v, idx + j0)
             if j0 != i0:
-                # the same tile, transposed, serves the rows of block j. The euclidean float32
-                # score is not symmetric (2 a.b - |b|^2), so recompute its row term.
-                st = s.T.contiguous()
-                if sq is not None:
-                    st.add_(sq[j0:j0 + bj][:, None]).sub_(sq[i0:i0 + bi][None, :])
-                kk = min(p, bi)
-                v, idx = torch.topk(st, kk, dim=1)
-                best_v[j0:j0 + bj], best_i[j0:j0 + bj] = _merge(
-                    best_v[j0:j0 + bj], best_i[j0:j0 + bj], v, idx + i0, p)
+                if sq is not None:  # euclidean float32 score 2 a.b - |b|^2 is not symmetric
+                    s.add_(sq[j0:j0 + block][None, :]).sub_(sq[i0:i0 + block][:, None])
+                v, idx = _top_p_columns(s, p)
+                add(j0, v, idx + i0)
+    best_v = torch.empty((n, p))
+    best_i = torch.empty((n, p), dtype=torch.int64)
+    for i0 in starts:
+        best_v[i0:i0 + block], best_i[i0:i0 + block] = reduce(pending.pop(i0))
     return best_v.numpy().astype(np.float64), best_i.numpy()
 
 
