@@ -185,12 +185,13 @@ def render_markdown(report: dict) -> str:
             f"| {r['name']} | {r['n_samples']} | {_fmt_acc(r['scene_accuracy'])} | "
             f"{_fmt_acc(r['phase_accuracy'])} | {_fmt(c['value'])} | "
             f"{_fmt(c['cross_episode']['value'])} | {null_s} |")
-    lines += ["", "Chance levels (majority label of the same candidate pool):", ""]
+    lines += ["", "Chance levels: majority label of the same candidate pool / guessing at the label "
+              "frequencies:", ""]
     for r in report["representations"]:
-        sc = r["scene_accuracy"]
-        scene_chance = "n/a" if not sc else f"{100 * sc['chance']:.1f}%"
+        sc, pa = r["scene_accuracy"], r["phase_accuracy"]
+        scene_chance = "n/a" if not sc else f"{100 * sc['chance']:.1f}% / {100 * sc['chance_prior']:.1f}%"
         lines.append(f"- {r['name']}: scene {scene_chance}, "
-                     f"task progress {100 * r['phase_accuracy']['chance']:.1f}%; "
+                     f"task progress {100 * pa['chance']:.1f}% / {100 * pa['chance_prior']:.1f}%; "
                      f"ties at the k-th neighbour: {r['cknna']['ties_embeddings']} (embeddings), "
                      f"{r['cknna']['ties_states']} (states)")
     return "\n".join(lines) + "\n"

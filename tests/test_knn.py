@@ -89,3 +89,13 @@ def test_bundle_level_phase_and_scene_accuracy():
     assert scene_accuracy(b).accuracy == 1.0
     pa = phase_accuracy(b, n_phases=4)
     assert pa.accuracy > 0.8 and pa.chance < 0.5
+
+
+def test_chance_levels_leave_one_episode_out_majority_and_prior():
+    # balanced labels, one label per episode: the pool of other episodes always has a majority
+    # of the OTHER label, so the majority baseline is 0 while the prior guess is 0.5
+    episode = np.repeat(np.arange(8), 5)
+    y = np.repeat(np.arange(8) % 2, 5)
+    x = np.random.default_rng(4).normal(size=(40, 3))
+    r = knn_accuracy(x, y, episode, k=3)
+    assert r.chance == 0.0 and r.chance_prior == pytest.approx(0.5)

@@ -8,9 +8,11 @@ classified by its own trajectory's neighbours. Never split by frame: a random fr
 ~100% on data with no signal at all, because consecutive frames are near-duplicates.
 
 Reported: accuracy, balanced accuracy (mean per-class recall), a 95% percentile bootstrap
-interval over episodes (episodes resampled with replacement, n_boot times), and the chance level:
-the accuracy of always predicting the majority label of the same candidate pool (other episodes,
-same group), computed per sample.
+interval over episodes (episodes resampled with replacement, n_boot times), and two chance levels:
+`chance`, the accuracy of always predicting the majority label of the same candidate pool (other
+episodes, same group), computed per sample -- with balanced classes this leave-one-episode-out
+majority is biased AGAINST the true label and can be 0 -- and `chance_prior` = sum_c p_c^2, the
+expected accuracy of guessing labels at their overall frequencies.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ class KNNResult:
     balanced_accuracy: float
     ci95: tuple[float, float]
     chance: float
+    chance_prior: float
     k: int
     metric: str
     n_samples: int
@@ -37,7 +40,8 @@ class KNNResult:
 
     def to_dict(self) -> dict:
         return {"value": self.accuracy, "ci95": [self.ci95[0], self.ci95[1]],
-                "chance": self.chance, "balanced": self.balanced_accuracy, "k": self.k,
+                "chance": self.chance, "chance_prior": self.chance_prior,
+                "balanced": self.balanced_accuracy, "k": self.k,
                 "metric": self.metric, "n_classes": self.n_classes}
 
 
@@ -113,6 +117,7 @@ def knn_accuracy(features: np.ndarray, labels: np.ndarray, episode: np.ndarray, 
     return KNNResult(
         accuracy=float(np.mean(correct)), balanced_accuracy=float(np.mean(recalls)),
         ci95=_bootstrap_ci(correct, episode_idx, n_boot, seed), chance=float(np.mean(chance)),
+        chance_prior=float(np.sum((np.bincount(y) / n) ** 2)),
         k=k, metric=metric, n_samples=n, n_episodes=n_episodes, n_classes=len(classes),
         predictions=classes[pred])
 

@@ -1,0 +1,65 @@
+"""The demo job: generated MuJoCo data -> reference bundles -> report.
+
+    rsclviz demo --out runs/demo
+
+1. generate the `quick` dataset into OUT/data (skipped when a dataset made with the same
+   arguments is already there; an interrupted generation resumes);
+2. build the reference bundles (raw pixels, ground-truth proprioceptive state) from it into
+   OUT/bundles/;
+3. measure both and write OUT/report.json and OUT/report.md.
+
+Until the trainer lands this is the end-to-end main job: it exercises the generator, the LeRobot
+writer and reader, the bundle format and every measure on data made on this machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from rsclviz.errors import RsclvizError
+
+
+def _dataset_matches(path: Path, args_json: dict) -> bool:
+    meta = path / "meta" / "rsclviz.json"
+    if not (path / "meta" / "info.json").exists() or not meta.exists():
+        return False
+    try:
+        stored = json.loads(meta.read_text()).get("dataset", {}).get("args")
+    except (OSError, json.JSONDecodeError):
+        return False
+    return stored == args_json
+
+
+def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, stride: int = 4,
+             seed: int = 0, image_size: int = 96, n_perm: int = 200, progress: bool = True) -> dict:
+    """Run the demo job (see module doc); returns the report dict."""
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.extract import reference_bundle
+    from rsclviz.report import Protocol, build_report, write_report
+    from rsclviz.sim.generate import generate
+    from rsclviz.sim.plan import make_args
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RsclvizError(f"{out}: exists and is not a directory")
+    data = out / "data"
+    args = make_args(preset=preset, episodes=None, tasks=None, families=None,
+                     image_size=image_size, seed=seed, replay_from=None)
+    if not _dataset_matches(data, args.to_json()):
+        if data.exists() and (data / "meta").exists():
+            raise RsclvizError(f"{data}: holds a dataset made with other arguments; "
+                               "remove it or choose another --out")
+        generate(data, args, workers=workers, progress=progress)
+    ds = open_dataset(data)
+    bundles = []
+    for kind in ("pixels", "proprio"):
+        b = reference_bundle(ds, kind, stride=stride, progress=progress)
+        b.save(out / "bundles" / f"{kind}.npz")
+        bundles.append(b)
+    report = build_report(bundles, Protocol(n_perm=n_perm, seed=seed))
+    report["dataset"] = {"path": os.fspath(data), "episodes": ds.num_episodes,
+                         "frames": ds.num_frames, "stride": stride, "generate_args": args.to_json()}
+    write_report(out, report)
+    return report
