@@ -23,11 +23,21 @@ _GL_CONTEXT: "mujoco.GLContext | None" = None
 _GL_PID: int | None = None
 
 
+def _context_class():
+    """EGL without a display (even if `mujoco` was imported before MUJOCO_GL was set)."""
+    backend = os.environ.get("MUJOCO_GL", "").lower()
+    if backend == "egl" or (not os.environ.get("DISPLAY") and backend in ("", "glfw")):
+        from mujoco.egl import GLContext
+
+        return GLContext
+    return mujoco.GLContext
+
+
 def gl_context() -> "mujoco.GLContext":
     """This process's GL context (created on first call, made current)."""
     global _GL_CONTEXT, _GL_PID
     if _GL_CONTEXT is None or _GL_PID != os.getpid():
-        _GL_CONTEXT = mujoco.GLContext(64, 64)
+        _GL_CONTEXT = _context_class()(64, 64)
         _GL_PID = os.getpid()
     _GL_CONTEXT.make_current()
     return _GL_CONTEXT
