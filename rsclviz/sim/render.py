@@ -73,6 +73,8 @@ class Renderer:
         if self._con is None:
             raise RuntimeError("renderer is closed")
         gl_context()
+        # several MjrContexts may share the GL context: bind this one's offscreen buffer
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._cam.fixedcamid = camera if isinstance(camera, int) else self.model.camera(camera).id
         mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam,
                                mujoco.mjtCatBit.mjCAT_ALL, self._scene)

@@ -274,11 +274,11 @@ def _backsplash_and_upper_cabinets(b: _Builder, y_range, skip=None) -> None:
 def _distractors(b: _Builder, family: int) -> None:
     """0-5 small props (cups, boxes, fruit, bottles) in free areas of the table, outside the workspace."""
     rng = b.rng
-    zones = {
-        0: [((0.95, 1.15), (-0.9, 0.9)), ((0.2, 0.85), (0.6, 0.95)), ((0.2, 0.85), (-0.95, -0.6))],
-        1: [((0.95, 1.05), (-0.45, 0.75)), ((0.2, 0.85), (0.58, 0.78))],
-        2: [((0.2, 0.85), (0.58, 0.9)), ((0.2, 0.85), (-0.9, -0.58)), ((0.95, 1.3), (0.5, 0.9))],
-        3: [((0.2, 0.8), (0.58, 0.9)), ((0.2, 0.8), (-0.9, -0.58)), ((1.0, 1.3), (0.5, 0.9))],
+    zones = {  # (x range, y range) of the prop's centre; footprints stay outside ARM_WORKSPACE
+        0: [((1.0, 1.15), (-0.9, 0.9)), ((0.2, 0.85), (0.62, 0.95)), ((0.2, 0.85), (-0.95, -0.62))],
+        1: [((0.98, 1.05), (-0.45, 0.75)), ((0.2, 0.85), (0.62, 0.78))],
+        2: [((0.2, 0.85), (0.62, 0.9)), ((0.2, 0.85), (-0.9, -0.62)), ((0.98, 1.3), (0.5, 0.9))],
+        3: [((0.2, 0.8), (0.62, 0.9)), ((0.2, 0.8), (-0.9, -0.62)), ((1.0, 1.3), (0.5, 0.9))],
     }[family]
     for _ in range(int(rng.integers(0, 6))):
         (x0, x1), (y0, y1) = zones[rng.integers(len(zones))]
