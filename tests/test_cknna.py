@@ -132,3 +132,16 @@ def test_bad_inputs(make, msg):
     x, y = make(a)
     with pytest.raises(ValueError, match=msg):
         cknna(x, y, 10)
+
+
+@pytest.mark.parametrize("n_states,exclude", [(5, False), (5, True), (30, True)])
+def test_tie_classes_larger_than_the_candidate_list(n_states, exclude):
+    # ~60 copies of each of 5 states: more exact duplicates than the float32 candidate list holds,
+    # so rows go through the full-row fallback; the sample-threshold path must not lose any
+    rng = np.random.default_rng(12)
+    states = rng.normal(size=(n_states, 10))[rng.integers(0, n_states, size=300)]
+    emb = rng.normal(size=(300, 16))
+    ep = np.repeat(np.arange(30), 10) if exclude else None
+    ref = cknna_dense(emb, states, 10, exclude=ep, tol=1e-10)
+    for blk in (13, 64, 4096):
+        assert cknna(emb, states, 10, exclude=ep, block=blk).value == pytest.approx(ref, rel=1e-9)

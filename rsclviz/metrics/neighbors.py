@@ -24,8 +24,8 @@ How it works, for rows X [N, d]:
    has the same snapped score as the k-th.
 
 Metrics: "cosine" (rows L2-normalised, score = inner product: the CKNNA convention),
-"euclidean" (rows centred, score = -||x_i - x_j||^2, ranked exactly in float64; the float32
-stage ranks by 2 x_i.x_j - ||x_j||^2, which orders a row's candidates identically) and "dot".
+"euclidean" (rows centred, score = -||x_i - x_j||^2; the float32 stage computes it as
+2 x_i.x_j - ||x_i||^2 - ||x_j||^2) and "dot".
 """
 
 from __future__ import annotations
@@ -102,13 +102,14 @@ def _float32_error_bound(x: np.ndarray, metric: str) -> float:
 
     Rounding the inputs to float32 and a length-d dot product in float32 each cost at most
     gamma = (d + 2) u |x||y| with u = 2**-24 (Higham, Accuracy and Stability, Sec. 3.1);
-    the euclidean float32 score 2 x.y - |y|^2 accumulates three such terms.
+    the euclidean float32 score 2 x.y - |x|^2 - |y|^2 accumulates three such terms plus two
+    subtractions.
     """
     d = x.shape[1]
     u = 2.0 ** -24
     max_sq = float(np.max(np.einsum("ij,ij->i", x, x))) if len(x) else 0.0
     gamma = (d + 2) * u / (1 - (d + 2) * u)
-    factor = 3.0 if metric == "euclidean" else 1.0
+    factor = 4.0 if metric == "euclidean" else 1.0
     return factor * gamma * max_sq * 1.01 + np.finfo(np.float32).tiny
 
 
@@ -157,7 +158,7 @@ def knn_graph(
     old_threads = torch.get_num_threads()
     torch.set_num_threads(_num_threads(n))
     try:
-        best_v, best_i = _candidate_search(xp, p, metric, ex, rs, block)
+        best_v, best_i = _candidate_search(xp, p, metric, ex, rs, block, delta)
         indices, scores, ties = _exact_choice(xp, k, metric, ex, rs, best_v, best_i, delta, tol)
     finally:
         torch.set_num_threads(old_threads)
@@ -190,11 +191,12 @@ def _check_enough_candidates(n: int, k: int, ex: np.ndarray | None, rs: np.ndarr
                          "use a smaller k or more episodes")
 
 
-def _float32_scores(a: torch.Tensor, b: torch.Tensor, b_sq: torch.Tensor | None) -> torch.Tensor:
-    """Tile of float32 scores [len(a), len(b)]; euclidean ranks by 2 a.b - |b|^2 (same order)."""
+def _float32_scores(a: torch.Tensor, b: torch.Tensor, sq: tuple | None) -> torch.Tensor:
+    """Tile of float32 scores [len(a), len(b)]: a.b, or for euclidean (sq = (|a|^2, |b|^2))
+    2 a.b - |a|^2 - |b|^2 = -|a - b|^2, symmetric like the exact score."""
     s = a @ b.T
-    if b_sq is not None:
-        s.mul_(2.0).sub_(b_sq[None, :])
+    if sq is not None:
+        s.mul_(2.0).sub_(sq[0][:, None]).sub_(sq[1][None, :])
     return s
 
 
@@ -214,104 +216,105 @@ def _mask_tile(s: torch.Tensor, i0: int, j0: int, ex, rs) -> None:
         s.masked_fill_(eq if same_is_bad else ~eq, float("-inf"))
 
 
-GROUP = 32  # group size of the max-filter in _top_p
-
-
-def _top_p(s: torch.Tensor, p: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Top-p values and column indices of each row of s [R, L] (a true top-p multiset, any order).
-
-    torch.topk costs ~1-12 ns per element on this kind of CPU (worse for short rows), while a
-    max over contiguous groups of 32 costs ~0.2 ns: the top p elements lie in the p groups with
-    the largest maxima (also with ties), so only those p * 32 entries go through topk.
-    """
-    r, length = s.shape
-    p = min(p, length)
-    n_groups = length // GROUP
-    if n_groups < 2 * p:
-        return torch.topk(s, p, dim=1)
-    full = n_groups * GROUP
-    gmax = s[:, :full].reshape(r, n_groups, GROUP).amax(dim=2)
-    top_groups = torch.topk(gmax, p, dim=1).indices  # [R, p]
-    cols = (top_groups[:, :, None] * GROUP + torch.arange(GROUP)).reshape(r, p * GROUP)
-    if full < length:  # the ragged tail is always a candidate
-        cols = torch.cat([cols, torch.arange(full, length).expand(r, -1)], dim=1)
-    v, pos = torch.topk(torch.gather(s, 1, cols), p, dim=1)
-    return v, torch.gather(cols, 1, pos)
-
-
-def _top_p_columns(s: torch.Tensor, p: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Top-p values and ROW indices of each column of s [R, L], as [L, p] tensors.
-
-    Same group-max filter as `_top_p`, taken along dim 0 (a vectorised reduction over rows), so
-    only a 1/32-size array and the surviving p * 32 entries per column are ever transposed.
-    """
-    r, length = s.shape
-    p = min(p, r)
-    n_groups = r // GROUP
-    if n_groups < 2 * p:
-        return _top_p(s.T.contiguous(), p)
-    full = n_groups * GROUP
-    gmax = s[:full].reshape(n_groups, GROUP, length).amax(dim=1)  # [G, L]
-    top_groups = torch.topk(gmax.T.contiguous(), p, dim=1).indices  # [L, p]
-    rows = (top_groups[:, :, None] * GROUP + torch.arange(GROUP)).reshape(length, p * GROUP)
-    if full < r:
-        rows = torch.cat([rows, torch.arange(full, r).expand(length, -1)], dim=1)
-    vals = torch.gather(s, 0, rows.T.contiguous()).T  # [L, p * GROUP]
-    v, pos = torch.topk(vals, p, dim=1)
-    return v, torch.gather(rows, 1, pos)
-
-
 def _default_block(n: int) -> int:
-    """Tile side: ~N/8 (diagonal tiles, computed whole, then waste ~1/16 of the work), 512..4096."""
+    """Tile side: ~N/8 (diagonal tiles are computed whole: ~1/16 extra work), 512..4096."""
     return int(min(4096, max(512, 1 << int(np.log2(max(1, n // 8))))))
 
 
-def _candidate_search(xp, p, metric, ex, rs, block):
+FLOOR = float(np.finfo(np.float32).min)  # finite: masked (-inf) entries never pass a threshold
+
+
+def _sample_thresholds(x32, sq, p, ex, rs, block, delta, n_sample=2048):
+    """A lower bound [N] of each row's final p-th best float32 score: its p-th best over a fixed
+    sample of columns (admissible ones only; FLOOR when the sample has fewer than p), minus
+    2 delta, because the sweep computes the same pairs in other tile shapes and so rounds them
+    differently (each within delta of the exact score)."""
+    n = x32.shape[0]
+    cols = np.unique(np.linspace(0, n - 1, min(n, n_sample)).astype(np.int64))
+    xs = x32[cols]
+    thr = torch.full((n,), FLOOR)
+    for i0 in range(0, n, block):
+        i1 = min(n, i0 + block)
+        s = _float32_scores(x32[i0:i1], xs, None if sq is None else (sq[i0:i1], sq[cols]))
+        bad = torch.from_numpy(np.arange(i0, i1)[:, None] == cols[None, :])
+        if ex is not None:
+            bad |= torch.from_numpy(ex[i0:i1, None] == ex[cols][None, :])
+        if rs is not None:
+            bad |= torch.from_numpy(rs[i0:i1, None] != rs[cols][None, :])
+        s.masked_fill_(bad, float("-inf"))
+        if s.shape[1] >= p:
+            thr[i0:i1] = (torch.topk(s, p, dim=1).values[:, -1] - 2.0 * delta).clamp_min(FLOOR)
+    return thr
+
+
+def _candidate_search(xp, p, metric, ex, rs, block, delta):
     """Running top-p float32 candidates of every row (see module doc, step 1).
 
-    The score matrix is symmetric, so it is computed in square tiles (I, J) with J >= I only:
-    each off-diagonal tile serves the rows of block I (top-p along its rows) and the rows of
-    block J (top-p along its columns). Partial lists are kept per block and merged lazily.
+    The score matrix is symmetric, so it is computed in square tiles (I, J) with J >= I only;
+    each off-diagonal tile serves the rows of block I and, through its columns, those of block J.
+    torch.topk on tiles costs ~1-12 ns per element on this kind of CPU, so instead every row
+    keeps a threshold (a lower bound of its final p-th best score, first from a column sample,
+    then its running p-th best of the sweep's own values) and a tile contributes only the
+    entries at or above it (two
+    compares and one nonzero per element). The hits are merged into each row's top-p list when
+    they pile up and once its block has seen every column.
     """
     n = xp.shape[0]
     x32 = torch.from_numpy(xp.astype(np.float32))
     sq = (x32 * x32).sum(dim=1) if metric == "euclidean" else None
     starts = list(range(0, n, block))
-    pending: dict[int, list] = {i0: [] for i0 in starts}  # block start -> [(values, indices)]
-    max_chunks = 8
+    thr = _sample_thresholds(x32, sq, p, ex, rs, block, delta)
+    best_v = torch.full((n, p), float("-inf"))
+    best_i = torch.zeros((n, p), dtype=torch.int64)
+    pending: dict[int, list] = {i0: [] for i0 in starts}  # block -> [(rows, cols, vals)]
+    pending_size = dict.fromkeys(starts, 0)
 
-    def reduce(chunks):
-        v = torch.cat([c[0] for c in chunks], dim=1)
-        i = torch.cat([c[1] for c in chunks], dim=1)
-        if v.shape[1] < p:  # pad so every row has p entries
-            pad = p - v.shape[1]
-            v = torch.cat([v, torch.full((v.shape[0], pad), float("-inf"))], dim=1)
-            i = torch.cat([i, torch.zeros((i.shape[0], pad), dtype=torch.int64)], dim=1)
-        top_v, pos = torch.topk(v, p, dim=1)
-        return top_v, torch.gather(i, 1, pos)
+    def compact(b0: int) -> None:
+        """Merge block b0's pending hits into its rows' top-p lists; raise the thresholds."""
+        b1 = min(n, b0 + block)
+        if not pending[b0]:
+            return
+        r = torch.cat([torch.arange(b0, b1).repeat_interleave(p)] + [h[0] for h in pending[b0]])
+        c = torch.cat([best_i[b0:b1].reshape(-1)] + [h[1] for h in pending[b0]])
+        v = torch.cat([best_v[b0:b1].reshape(-1)] + [h[2] for h in pending[b0]])
+        pending[b0], pending_size[b0] = [], 0
+        order = torch.sort(v, descending=True, stable=True).indices
+        order = order[torch.sort(r[order], stable=True).indices]  # by row, then score desc
+        r, c, v = r[order], c[order], v[order]
+        first = torch.searchsorted(r, torch.arange(b0, b1))
+        rank = torch.arange(len(r)) - first[r - b0]
+        keep = rank < p
+        bv = torch.full((b1 - b0, p), float("-inf"))
+        bi = torch.zeros((b1 - b0, p), dtype=torch.int64)
+        bv[r[keep] - b0, rank[keep]] = v[keep]
+        bi[r[keep] - b0, rank[keep]] = c[keep]
+        best_v[b0:b1], best_i[b0:b1] = bv, bi
+        thr[b0:b1] = torch.maximum(thr[b0:b1], bv[:, -1].clamp_min(FLOOR))
 
-    def add(j0, v, idx):
-        chunks = pending[j0]
-        chunks.append((v, idx))
-        if len(chunks) >= max_chunks:
-            pending[j0] = [reduce(chunks)]
+    def push(b0: int, rows, cols, vals) -> None:
+        pending[b0].append((rows, cols, vals))
+        pending_size[b0] += len(rows)
+        if pending_size[b0] > 4 * block * p:
+            compact(b0)
 
     for a, i0 in enumerate(starts):
-        xi = x32[i0:i0 + block]
+        i1 = min(n, i0 + block)
         for j0 in starts[a:]:
-            s = _float32_scores(xi, x32[j0:j0 + block], None if sq is None else sq[j0:j0 + block])
+            j1 = min(n, j0 + block)
+            s = _float32_scores(x32[i0:i1], x32[j0:j1], None if sq is None else (sq[i0:i1], sq[j0:j1]))
             _mask_tile(s, i0, j0, ex, rs)
-            v, idx = _top_p(s, p)
-            add(i0, v, idx + j0)
+            t_rows, t_cols = thr[i0:i1], thr[j0:j1]
+            hit = s >= t_rows[:, None]
             if j0 != i0:
-                if sq is not None:  # euclidean float32 score 2 a.b - |b|^2 is not symmetric
-                    s.add_(sq[j0:j0 + block][None, :]).sub_(sq[i0:i0 + block][:, None])
-                v, idx = _top_p_columns(s, p)
-                add(j0, v, idx + i0)
-    best_v = torch.empty((n, p))
-    best_i = torch.empty((n, p), dtype=torch.int64)
-    for i0 in starts:
-        best_v[i0:i0 + block], best_i[i0:i0 + block] = reduce(pending.pop(i0))
+                hit |= s >= t_cols[None, :]
+            r, c = hit.nonzero(as_tuple=True)
+            v = s[r, c]
+            side = v >= t_rows[r]
+            push(i0, r[side] + i0, c[side] + j0, v[side])
+            if j0 != i0:  # the same entries, seen from the rows of block J
+                side = v >= t_cols[c]
+                push(j0, c[side] + j0, r[side] + i0, v[side])
+        compact(i0)  # block I has now seen every column
     return best_v.numpy().astype(np.float64), best_i.numpy()
 
 
