@@ -224,12 +224,13 @@ def _default_block(n: int) -> int:
 FLOOR = float(np.finfo(np.float32).min)  # finite: masked (-inf) entries never pass a threshold
 
 
-def _sample_thresholds(x32, sq, p, ex, rs, block, delta, n_sample=2048):
+def _sample_thresholds(x32, sq, p, ex, rs, block, delta):
     """A lower bound [N] of each row's final p-th best float32 score: its p-th best over a fixed
     sample of columns (admissible ones only; FLOOR when the sample has fewer than p), minus
     2 delta, because the sweep computes the same pairs in other tile shapes and so rounds them
     differently (each within delta of the exact score)."""
     n = x32.shape[0]
+    n_sample = int(np.clip(n // 16, 4 * p, 2048))  # ~1/16 of the sweep's work at most
     cols = np.unique(np.linspace(0, n - 1, min(n, n_sample)).astype(np.int64))
     xs = x32[cols]
     thr = torch.full((n,), FLOOR)
