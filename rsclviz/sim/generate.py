@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -142,8 +144,8 @@ def _run(todo: list, stage: Path, *, workers: int, progress: bool, total: int, a
             for job in jobs:
                 advance(*work(job))
             return
-        with _worker_env(), ProcessPoolExecutor(min(workers, len(jobs)),
-                                                mp_context=mp.get_context("spawn")) as pool:
+        with _worker_env(), ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                                                initializer=_init_worker, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(work, job) for job in jobs]
             try:
                 for fut in as_completed(futures):
@@ -155,6 +157,19 @@ def _run(todo: list, stage: Path, *, workers: int, progress: bool, total: int, a
                 for fut in futures:
                     fut.cancel()
                 raise
+
+
+def _init_worker(parent_pid: int) -> None:
+    """In each worker: leave Ctrl-C to the parent, and exit if the parent is killed (otherwise
+    an orphaned worker would wait for jobs forever)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def work(job: tuple[EpisodeSpec | ReplaySpec, str]) -> tuple[int, bool]:
