@@ -44,7 +44,9 @@ class GenerateResult:
     episodes: int
     frames: int
     made: int                      # episodes made by this run (the rest were staged before)
-    seconds: float
+    seconds: float                 # wall time of the whole run
+    seconds_episodes: float = 0.0  # ... of simulating + rendering (the worker pool)
+    seconds_write: float = 0.0     # ... of assembling the dataset (PNG encoding, parquet)
     success: dict[str, list[int]] = field(default_factory=dict)  # task -> [successes, episodes]
 
 
@@ -66,6 +68,7 @@ def generate(out: str | os.PathLike, args: GenerateArgs, *, workers: int = 2, pr
     done = set(staging.open_stage(stage, args.to_json()))
     todo = [s for s in specs if s.index not in done]
     _run(todo, stage, workers=workers, progress=progress, total=len(specs), already=len(done))
+    t1 = time.perf_counter()
 
     missing = sorted(set(range(len(specs))) - set(staging.finished(stage)))
     if missing:
@@ -80,11 +83,13 @@ def generate(out: str | os.PathLike, args: GenerateArgs, *, workers: int = 2, pr
 
     from rsclviz.datasets.lerobot_v3 import write_dataset
 
+    t2 = time.perf_counter()
     write_dataset(out, staging.StagedEpisodes(stage, len(specs)), fps=FPS, robot_type=ROBOT_TYPE,
                   feature_names=FEATURE_NAMES, dataset_meta=dataset_meta(args), progress=progress,
                   overwrite=overwrite)
     staging.remove_stage(stage)
-    result.seconds = time.perf_counter() - t0
+    t3 = time.perf_counter()
+    result.seconds, result.seconds_episodes, result.seconds_write = t3 - t0, t1 - t0, t3 - t2
     return result
 
 

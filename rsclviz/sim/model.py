@@ -27,13 +27,13 @@ from rsclviz.sim.tasks.base import DEFAULT_PALETTE, OBJECT_DEFAULTS_XML, Task
 CAMERAS = ("left_shoulder", "right_shoulder", "wrist")
 TIMESTEP = 0.002
 
-_SHOULDER_TARGET = np.array([0.55, 0.0, TABLE_Z + 0.05])
+_SHOULDER_TARGET = np.array([0.52, 0.0, TABLE_Z + 0.02])
 
 
 def _shoulder_camera(name: str, side: float) -> str:
-    pos = np.array([-0.18, 0.56 * side, TABLE_Z + 0.72])
+    pos = np.array([-0.12, 0.68 * side, TABLE_Z + 0.80])
     return (f'<camera name="{name}" pos="{" ".join(f"{v:.4f}" for v in pos)}" '
-            f'xyaxes="{look_at_xyaxes(pos, _SHOULDER_TARGET)}" fovy="58"/>')
+            f'xyaxes="{look_at_xyaxes(pos, _SHOULDER_TARGET)}" fovy="55"/>')
 
 
 def model_xml(task: Task, layout: dict[str, Any], scene: SceneSpec | None = None, *,
