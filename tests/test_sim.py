@@ -29,7 +29,7 @@ def trajectories():
 def _check_image(img: np.ndarray, what: str) -> None:
     assert img.dtype == np.uint8 and img.shape == (SIZE, SIZE, 3), what
     assert img.std() > 8, f"{what}: nearly constant image (std {img.std():.1f})"
-    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 20, f"{what}: too few colours"
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 8, f"{what}: too few colours"
     assert 10 < img.mean() < 245, f"{what}: blank image (mean {img.mean():.1f})"
 
 
@@ -211,6 +211,18 @@ def test_env_resets_to_the_experts_initial_state_and_replays_its_actions(traject
         ok, info = env.success()
         assert ok, (task, info)
         np.testing.assert_allclose(env.joint_targets, traj.features["action.joints"][-1], atol=1e-4)
+
+
+def test_env_from_episode_meta_starts_where_the_episode_did():
+    ep = generate_episode(EpisodeSpec(index=0, task="reach", family=3, variant=5, seed=21, image_size=32))
+    env = TaskEnv.from_meta(ep.meta)
+    try:
+        np.testing.assert_allclose(env.observation()["state"], ep.features["observation.state"][0], atol=1e-6)
+        first = env.render()
+        for cam in CAMERAS:  # float64 state vs the stored float32 one: at most a few pixels differ
+            assert np.mean(first[cam] != ep.images[cam][0]) < 0.01
+    finally:
+        env.close()
 
 
 def test_env_observation_layout():

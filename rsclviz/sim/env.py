@@ -75,6 +75,15 @@ class TaskEnv:
         self.steps = 0
         self.reset()
 
+    @classmethod
+    def from_meta(cls, meta: dict[str, Any], **kwargs: Any) -> "TaskEnv":
+        """The environment of a generated episode from its stored metadata (`Episode.meta` /
+        `Dataset.episode_meta(i)`): same task, scene and randomized initial state."""
+        kwargs.setdefault("image_size", int(meta.get("image_size", 96)))
+        if "cameras" in meta:
+            kwargs.setdefault("cameras", tuple(meta["cameras"]))
+        return cls(meta["task_name"], int(meta["family"]), int(meta["variant"]), int(meta["seed"]), **kwargs)
+
     @property
     def instruction(self) -> str:
         return self.task.instruction

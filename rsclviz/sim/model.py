@@ -49,7 +49,7 @@ def model_xml(task: Task, layout: dict[str, Any], scene: SceneSpec | None = None
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="3"/>
   <visual>
     <global offwidth="{image_size}" offheight="{image_size}"/>
-    <quality offsamples="0" shadowsize="{shadow_size}"/>
+    <quality offsamples="0" shadowsize="{shadow_size}" numslices="16" numstacks="8" numquads="1"/>
     <map znear="0.01" zfar="30"/>
     {headlight}
   </visual>

@@ -160,7 +160,8 @@ def _lighting(rng: np.random.Generator) -> tuple[str, list[str]]:
 
 
 def _room(b: _Builder, family: int) -> None:
-    """Floor, walls and sky; the kitchens (families 1-3) have their back wall close behind."""
+    """Floor and walls (no skybox: the walls fill every view); the kitchens (families 1-3) have
+    their back wall close behind."""
     rng = b.rng
     if rng.random() < 0.5:
         c = b.jitter(_STONES[rng.integers(len(_STONES))], 0.08)
@@ -179,9 +180,6 @@ def _room(b: _Builder, family: int) -> None:
     b.box([back_x + 0.05, 0, 1.5], [0.05, 3.0, 1.5], material=wall, check=False)
     b.box([0.6, 2.2, 1.5], [2.5, 0.05, 1.5], material=wall, check=False)
     b.box([0.6, -2.2, 1.5], [2.5, 0.05, 1.5], material=wall, check=False)
-    sky = b.jitter((0.6, 0.7, 0.8), 0.1)
-    b.assets.append(f'<texture name="sky" type="skybox" builtin="gradient" rgb1="{_rgb3(sky)}" '
-                    f'rgb2="{_rgb3(sky * 0.3)}" width="32" height="32"/>')
 
 
 def _table(b: _Builder, x_range, y_range, kitchen: bool) -> None:
