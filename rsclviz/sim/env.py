@@ -47,6 +47,17 @@ def expert_rng(task: str, seed: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), TASK_NAMES.index(task), 1])
 
 
+def clip_action(action: np.ndarray) -> np.ndarray:
+    """The action [7] as the environment applies it: delta norms clipped, gripper in [0, 1]."""
+    a = np.array(action, np.float64).reshape(7)
+    for sl, limit in ((slice(0, 3), MAX_DELTA_POS), (slice(3, 6), MAX_DELTA_ROT)):
+        n = np.linalg.norm(a[sl])
+        if n > limit:
+            a[sl] *= limit / n
+    a[6] = min(max(a[6], 0.0), 1.0)
+    return a
+
+
 def state_vector(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     """observation.state [10]: TCP position (3), TCP 6D rotation (6), gripper opening (1)."""
     pos, rot = tcp_pose(model, data)
@@ -105,14 +116,8 @@ class TaskEnv:
 
     def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
         """Apply one 7-d action for one control step (1/20 s); returns the new observation."""
-        a = np.asarray(action, np.float64).reshape(7)
+        a = clip_action(action)
         dpos, drot = a[:3], a[3:6]
-        n = np.linalg.norm(dpos)
-        if n > MAX_DELTA_POS:
-            dpos = dpos * (MAX_DELTA_POS / n)
-        n = np.linalg.norm(drot)
-        if n > MAX_DELTA_ROT:
-            drot = drot * (MAX_DELTA_ROT / n)
         pos, rot = tcp_pose(self.model, self.data)
         q_target = self.ik.solve(self.data.qpos, pos + dpos, rot_from_axis_angle(drot) @ rot)
         self.data.ctrl[:arm.N_ARM] = q_target

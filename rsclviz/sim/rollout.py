@@ -26,7 +26,7 @@ import numpy as np
 from rsclviz.datasets.episode import Episode
 from rsclviz.errors import RsclvizError
 from rsclviz.sim import arm
-from rsclviz.sim.env import CONTROL_HZ, TaskEnv, expert_rng
+from rsclviz.sim.env import CONTROL_HZ, TaskEnv, clip_action, expert_rng
 from rsclviz.sim.experts import make_expert
 from rsclviz.sim.geometry import rot_from_6d
 from rsclviz.sim.model import CAMERAS
@@ -97,8 +97,7 @@ def simulate(task: str, seed: int) -> Trajectory:
         cols["observation.state"][t] = obs["state"]
         cols["observation.joints"][t] = obs["joints"]
         cols["observation.environment_state"][t] = obs["env_state"]
-        action = expert.act(obs["state"][:3], rot_from_6d(obs["state"][3:9]))
-        action[6] = np.clip(action[6], 0.0, 1.0)
+        action = clip_action(expert.act(obs["state"][:3], rot_from_6d(obs["state"][3:9])))
         cols["action"][t] = action
         obs = env.step(action)
         cols["action.joints"][t] = env.joint_targets
