@@ -253,12 +253,11 @@ def _candidate_search(xp, p, metric, ex, rs, block, delta):
 
     The score matrix is symmetric, so it is computed in square tiles (I, J) with J >= I only;
     each off-diagonal tile serves the rows of block I and, through its columns, those of block J.
-    torch.topk on tiles costs ~1-12 ns per element on this kind of CPU, so instead every row
-    keeps a threshold (a lower bound of its final p-th best score, first from a column sample,
-    then its running p-th best of the sweep's own values) and a tile contributes only the
-    entries at or above it (two
-    compares and one nonzero per element). The hits are merged into each row's top-p list when
-    they pile up and once its block has seen every column.
+    torch.topk over whole tiles costs ~1-12 ns per element on this kind of CPU, so instead every
+    row keeps a threshold (a lower bound of its final p-th best score: first from a column
+    sample, then its running p-th best among the sweep's own values) and a tile contributes only
+    the entries at or above it (a compare and a nonzero per element); those few hits are merged
+    into the rows' top-p lists right away, which raises the thresholds for the next tile.
     """
     n = xp.shape[0]
     x32 = torch.from_numpy(xp.astype(np.float32))
@@ -267,36 +266,25 @@ def _candidate_search(xp, p, metric, ex, rs, block, delta):
     thr = _sample_thresholds(x32, sq, p, ex, rs, block, delta)
     best_v = torch.full((n, p), float("-inf"))
     best_i = torch.zeros((n, p), dtype=torch.int64)
-    pending: dict[int, list] = {i0: [] for i0 in starts}  # block -> [(rows, cols, vals)]
-    pending_size = dict.fromkeys(starts, 0)
 
-    def compact(b0: int) -> None:
-        """Merge block b0's pending hits into its rows' top-p lists; raise the thresholds."""
-        b1 = min(n, b0 + block)
-        if not pending[b0]:
+    def merge(b0: int, rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor) -> None:
+        """Merge hits (rows local to block b0, sorted ascending) into their rows' top-p lists."""
+        if len(rows) == 0:
             return
-        r = torch.cat([torch.arange(b0, b1).repeat_interleave(p)] + [h[0] for h in pending[b0]])
-        c = torch.cat([best_i[b0:b1].reshape(-1)] + [h[1] for h in pending[b0]])
-        v = torch.cat([best_v[b0:b1].reshape(-1)] + [h[2] for h in pending[b0]])
-        pending[b0], pending_size[b0] = [], 0
-        order = torch.sort(v, descending=True, stable=True).indices
-        order = order[torch.sort(r[order], stable=True).indices]  # by row, then score desc
-        r, c, v = r[order], c[order], v[order]
-        first = torch.searchsorted(r, torch.arange(b0, b1))
-        rank = torch.arange(len(r)) - first[r - b0]
-        keep = rank < p
-        bv = torch.full((b1 - b0, p), float("-inf"))
-        bi = torch.zeros((b1 - b0, p), dtype=torch.int64)
-        bv[r[keep] - b0, rank[keep]] = v[keep]
-        bi[r[keep] - b0, rank[keep]] = c[keep]
-        best_v[b0:b1], best_i[b0:b1] = bv, bi
-        thr[b0:b1] = torch.maximum(thr[b0:b1], bv[:, -1].clamp_min(FLOOR))
-
-    def push(b0: int, rows, cols, vals) -> None:
-        pending[b0].append((rows, cols, vals))
-        pending_size[b0] += len(rows)
-        if pending_size[b0] > 4 * block * p:
-            compact(b0)
+        uniq, counts = torch.unique_consecutive(rows, return_counts=True)
+        starts_ = torch.cumsum(counts, 0) - counts
+        slot = torch.repeat_interleave(torch.arange(len(uniq)), counts)
+        pos = torch.arange(len(rows)) - starts_[slot]
+        m = int(counts.max())
+        g = uniq + b0  # global rows
+        dv = torch.full((len(uniq), m), float("-inf"))
+        di = torch.zeros((len(uniq), m), dtype=torch.int64)
+        dv[slot, pos] = vals
+        di[slot, pos] = cols
+        v, pos2 = torch.topk(torch.cat([best_v[g], dv], dim=1), p, dim=1)
+        best_v[g] = v
+        best_i[g] = torch.gather(torch.cat([best_i[g], di], dim=1), 1, pos2)
+        thr[g] = torch.maximum(thr[g], v[:, -1].clamp_min(FLOOR))
 
     for a, i0 in enumerate(starts):
         i1 = min(n, i0 + block)
@@ -304,18 +292,11 @@ def _candidate_search(xp, p, metric, ex, rs, block, delta):
             j1 = min(n, j0 + block)
             s = _float32_scores(x32[i0:i1], x32[j0:j1], None if sq is None else (sq[i0:i1], sq[j0:j1]))
             _mask_tile(s, i0, j0, ex, rs)
-            t_rows, t_cols = thr[i0:i1], thr[j0:j1]
-            hit = s >= t_rows[:, None]
-            if j0 != i0:
-                hit |= s >= t_cols[None, :]
-            r, c = hit.nonzero(as_tuple=True)
-            v = s[r, c]
-            side = v >= t_rows[r]
-            push(i0, r[side] + i0, c[side] + j0, v[side])
-            if j0 != i0:  # the same entries, seen from the rows of block J
-                side = v >= t_cols[c]
-                push(j0, c[side] + j0, r[side] + i0, v[side])
-        compact(i0)  # block I has now seen every column
+            r, c = (s >= thr[i0:i1][:, None]).nonzero(as_tuple=True)  # sorted by r
+            merge(i0, r, c + j0, s[r, c])
+            if j0 != i0:  # the same tile seen from the rows of block J: transposed view
+                c, r = (s >= thr[j0:j1][None, :]).T.nonzero(as_tuple=True)  # sorted by c
+                merge(j0, c, r + i0, s[r, c])
     return best_v.numpy().astype(np.float64), best_i.numpy()
 
 
