@@ -63,18 +63,18 @@ def peak_rss_gb() -> float:
 
 def case(name: str, n: int, d: int, k: int) -> dict:
     """Run one measurement in this process; returns a JSON-able dict."""
+    import torch  # imports stay outside the timed region
+
+    from rsclviz.metrics.cknna import cknna
+
     a, b = synthetic(n, d)
     base_rss = peak_rss_gb()
     t0 = time.perf_counter()
     if name == "dense":
         value = dense_reference_torch(a, b, k)
     elif name == "rsclviz":
-        from rsclviz.metrics.cknna import cknna
-
         value = cknna(a, b, k).value
     elif name == "floor":
-        import torch
-
         value = float("nan")
         for x in (a, b):
             xt = torch.nn.functional.normalize(torch.from_numpy(x), dim=-1)
