@@ -100,3 +100,13 @@ def test_select_keeps_validity():
     b = Bundle(**arrays(), meta=json.dumps({"name": "x"}))
     sub = b.select(np.flatnonzero(b.episode < 2))
     assert sub.n == 16 and sub.n_episodes == 2 and sub.name == "x"
+
+
+def test_outputs_get_the_usual_permissions_not_mkstemp_private_ones(tmp_path):
+    import os
+    import stat
+
+    from rsclviz.io import umask_mode
+
+    path = Bundle(**arrays()).save(tmp_path / "b.npz")
+    assert stat.S_IMODE(os.stat(path).st_mode) == umask_mode()

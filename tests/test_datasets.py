@@ -612,3 +612,14 @@ def test_cli_dataset_info_v21_and_errors(tmp_path, capsys):
                                                  '"features": {}}')
     assert main(["dataset", "info", str(tmp_path / "v21")]) == 2
     assert "unknown codebase_version 'v1.6'" in capsys.readouterr().err
+
+
+def test_written_dataset_directory_is_not_left_private(tmp_path):
+    # regression: mkdtemp makes the staging directory 0700 and the rename kept that mode
+    import os
+    import stat
+
+    from rsclviz.io import umask_mode
+
+    write_dataset(tmp_path / "ds", make_episodes(2), fps=10, progress=False)
+    assert stat.S_IMODE(os.stat(tmp_path / "ds").st_mode) == umask_mode(directory=True)

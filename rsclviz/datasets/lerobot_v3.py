@@ -57,6 +57,7 @@ from rsclviz.datasets.layout import (
     numeric_spec,
 )
 from rsclviz.datasets.modality import check_modality, default_modality
+from rsclviz.io import umask_mode
 from rsclviz.datasets.stats import ImageAccumulator, NumericAccumulator, to_json
 from rsclviz.errors import RsclvizError
 
@@ -92,6 +93,7 @@ def write_dataset(root: str | os.PathLike, episodes: Iterable[Episode], *, fps: 
         raise RsclvizError(f"{root}: already exists (pass overwrite=True to replace it)")
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
+    os.chmod(tmp, umask_mode(directory=True))  # mkdtemp makes it private (0700)
     try:
         writer = _Writer(tmp, root, fps=fps, feature_names=feature_names,
                          data_files_size_in_mb=data_files_size_in_mb)
