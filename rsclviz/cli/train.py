@@ -1,0 +1,72 @@
+"""CLI: `rsclviz pretrain-backbone` and `rsclviz train` (the compact VLA with or without RS-CL)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from rsclviz.cli.app import app
+
+
+@app.command("pretrain-backbone")
+def pretrain_backbone_cmd(
+    data: Annotated[Path, typer.Option(help="LeRobot dataset directory (camera frames)")],
+    out: Annotated[Path, typer.Option(help="output directory, e.g. backbones/NAME")],
+    size: Annotated[str, typer.Option(help="backbone size: tiny or small")] = "small",
+    steps: Annotated[Optional[int], typer.Option(help="SimCLR steps (default: the size's preset)")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(help="frames per SimCLR batch")] = None,
+    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+) -> None:
+    """Self-supervised (SimCLR) pre-training of the frozen backbone on camera frames only."""
+    from rsclviz.errors import RsclvizError
+    from rsclviz.model.backbone import META, pretrain_backbone
+
+    if (out / META).exists():
+        raise RsclvizError(f"{out}: a backbone already exists there")
+    summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed)
+    typer.echo(json.dumps(summary, indent=2))
+    typer.echo(f"wrote {out}")
+
+
+@app.command("train")
+def train_cmd(
+    data: Annotated[Path, typer.Option(help="LeRobot dataset directory")],
+    backbone: Annotated[Path, typer.Option(help="backbone directory (pretrain-backbone output or a "
+                                                "Hugging Face vision model directory)")],
+    out: Annotated[Path, typer.Option(help="run directory, e.g. runs/NAME")],
+    rscl: Annotated[Optional[bool], typer.Option("--rscl/--no-rscl", help="add the RS-CL loss")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="optimisation steps")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(help="global batch size")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="random seed")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="flat TOML file of TrainConfig fields")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="continue from OUT's last checkpoint")] = False,
+    size: Annotated[Optional[str], typer.Option(help="model size: tiny or small")] = None,
+    cache_dir: Annotated[Optional[Path], typer.Option(help="feature cache root (default BACKBONE/cache)")] = None,
+    no_progress: Annotated[bool, typer.Option("--no-progress", help="no progress bar")] = False,
+) -> None:
+    """Train the VLA with flow matching (and RS-CL); writes metrics.jsonl, checkpoints, loss_curve.png.
+
+    With --resume the run's saved config is used (only --steps may change it)."""
+    from rsclviz.model.config import TrainConfig
+    from rsclviz.train.trainer import train
+
+    flags = {"rscl": rscl, "steps": steps, "batch_size": batch_size, "seed": seed, "size": size}
+    flags = {k: v for k, v in flags.items() if v is not None}
+    if config is not None:
+        cfg = TrainConfig.from_toml(config, **flags)
+    else:
+        cfg = TrainConfig.for_size(flags.pop("size", "small"), **flags)
+    summary = train(data, backbone, out, cfg, resume=resume, cache_dir=cache_dir,
+                    progress=not no_progress, resume_steps=steps)
+    summary.pop("vla", None)
+    if summary.get("world", 1) == 1 or _is_main():
+        typer.echo(json.dumps(summary, indent=2))
+        typer.echo(f"wrote {out}")
+
+
+def _is_main() -> bool:
+    import os
+    return os.environ.get("RANK", "0") == "0"

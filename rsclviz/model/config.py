@@ -1,0 +1,150 @@
+"""One flat configuration for the compact GR00T-N1.5-style VLA and its RS-CL trainer.
+
+    cfg = TrainConfig.for_size("small")               # the default (~7M trainable parameters)
+    cfg = TrainConfig.from_toml("cfg.toml", size="tiny")  # preset, then the file's keys on top
+    cfg.replace(rscl=False, steps=100)
+
+Every field has one meaning; `to_json` is saved next to every output the config produced.
+Sizes: "small" (d_model 256, the default) and "tiny" (for tests, a few thousand parameters
+per block). Model fields describe the trainable part (adapter, projector, DiT); the frozen
+backbone has its own `BackboneConfig` (in `rsclviz.model.backbone`), saved with its weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from rsclviz.errors import RsclvizError
+
+SIZES = ("tiny", "small")
+SOFT_TARGETS = ("state", "none", "next_action", "next_action_seq")
+AUGMENTATIONS = ("view", "token", "feature", "span", "none")
+LAMBDA_SCHEDULES = ("cosine", "constant")
+
+
+@dataclass
+class TrainConfig:
+    # -- model: adapter f_phi (GR00T vlln + vl_self_attention) -------------------------------
+    size: str = "small"
+    adapter_layers: int = 2           # pre-LN bidirectional self-attention blocks (2-4)
+    adapter_heads: int = 4
+    adapter_mlp_ratio: int = 2        # small MLPs keep the second (augmented) adapter pass cheap
+    # -- projector g_psi ---------------------------------------------------------------------
+    projector_hidden: int = 2048
+    projection_dim: int = 128
+    # -- action decoder D_theta (DiT) --------------------------------------------------------
+    d_model: int = 256
+    dit_layers: int = 6               # alternating cross-attention (even) / self-attention (odd)
+    dit_heads: int = 4
+    mlp_ratio: int = 4
+    n_future_tokens: int = 8
+    horizon: int = 16                 # action chunk length H
+    state_hidden: int = 256           # state encoder MLP hidden width
+    # -- flow matching (GR00T N1.5) ----------------------------------------------------------
+    num_timestep_buckets: int = 1000
+    noise_beta_alpha: float = 1.5
+    noise_beta_beta: float = 1.0
+    noise_s: float = 0.999
+    num_inference_steps: int = 4
+    mask_padded_actions: bool = True  # padded steps after the episode end do not count in L_FM
+    # -- RS-CL -------------------------------------------------------------------------------
+    rscl: bool = True
+    tau: float = 0.2
+    beta: float = 1.0
+    soft_target: str = "state"        # state | none | next_action | next_action_seq
+    dtw_gamma: float = 10.0           # soft-DTW smoothing for soft_target = next_action_seq
+    augmentation: str = "view"        # view | token | feature | span | none
+    cutoff_ratio: float = 0.25        # fraction of tokens / features for token, feature, span
+    lambda_init: float = 1.0
+    lambda_schedule: str = "cosine"   # cosine (lambda_init -> 0) | constant
+    # -- optimisation ------------------------------------------------------------------------
+    steps: int = 200
+    batch_size: int = 64              # global batch (split over ranks in distributed runs)
+    lr: float = 1e-4
+    adam_beta1: float = 0.95
+    adam_beta2: float = 0.999
+    weight_decay: float = 1e-5
+    warmup_ratio: float = 0.05
+    seed: int = 0
+    # -- bookkeeping -------------------------------------------------------------------------
+    log_every: int = 1
+    ckpt_every: int = 50
+    keep_checkpoints: int = 2
+    extra: dict[str, Any] = field(default_factory=dict)  # free-form provenance, not used
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def for_size(cls, size: str = "small", **overrides: Any) -> "TrainConfig":
+        """The preset of `size` with `overrides` applied."""
+        if size not in SIZES:
+            raise RsclvizError(f"unknown model size {size!r}; expected one of {SIZES}")
+        base: dict[str, Any] = {"size": size}
+        if size == "tiny":
+            base.update(adapter_layers=2, adapter_heads=2, projector_hidden=64, projection_dim=16,
+                        d_model=32, dit_layers=2, dit_heads=2, mlp_ratio=2, n_future_tokens=2,
+                        state_hidden=32, batch_size=16, steps=20, ckpt_every=10)
+        base.update(overrides)
+        return cls(**base).validate()
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "config") -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise RsclvizError(f"{where}: unknown config key(s) {', '.join(unknown)}")
+        size = d.get("size", "small")
+        rest = {k: v for k, v in d.items() if k != "size"}
+        return cls.for_size(size, **rest)
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike, **overrides: Any) -> "TrainConfig":
+        """Read a flat TOML file (keys = field names); `overrides` (e.g. CLI flags) win."""
+        try:
+            with open(path, "rb") as f:
+                d = tomllib.load(f)
+        except OSError as e:
+            raise RsclvizError(f"{path}: cannot read config ({e.strerror})") from None
+        except tomllib.TOMLDecodeError as e:
+            raise RsclvizError(f"{path}: invalid TOML ({e})") from None
+        d.update({k: v for k, v in overrides.items() if v is not None})
+        return cls.from_dict(d, where=str(path))
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        return dataclasses.replace(self, **changes).validate()
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def validate(self) -> "TrainConfig":
+        def bad(msg: str) -> None:
+            raise RsclvizError(f"config: {msg}")
+        if self.size not in SIZES:
+            bad(f"size must be one of {SIZES}, got {self.size!r}")
+        if self.soft_target not in SOFT_TARGETS:
+            bad(f"soft_target must be one of {SOFT_TARGETS}, got {self.soft_target!r}")
+        if self.augmentation not in AUGMENTATIONS:
+            bad(f"augmentation must be one of {AUGMENTATIONS}, got {self.augmentation!r}")
+        if self.lambda_schedule not in LAMBDA_SCHEDULES:
+            bad(f"lambda_schedule must be one of {LAMBDA_SCHEDULES}, got {self.lambda_schedule!r}")
+        for name in ("steps", "batch_size", "d_model", "dit_layers", "horizon", "projection_dim",
+                     "projector_hidden", "log_every", "ckpt_every", "num_inference_steps",
+                     "num_timestep_buckets", "keep_checkpoints"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                bad(f"{name} must be a positive integer, got {v!r}")
+        if not 1 <= self.adapter_layers <= 8:
+            bad(f"adapter_layers must be in 1..8, got {self.adapter_layers}")
+        if self.d_model % self.dit_heads:
+            bad(f"d_model {self.d_model} is not divisible by dit_heads {self.dit_heads}")
+        for name in ("tau", "beta", "lr", "dtw_gamma"):
+            if not getattr(self, name) > 0:
+                bad(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 < self.cutoff_ratio < 1:
+            bad(f"cutoff_ratio must be in (0, 1), got {self.cutoff_ratio}")
+        if not 0 <= self.warmup_ratio < 1:
+            bad(f"warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
+        return self

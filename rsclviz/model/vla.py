@@ -1,0 +1,90 @@
+"""The composed VLA: frozen backbone tokens -> adapter f_phi -> (h, w); projector g_psi(w) = z;
+DiT action decoder D_theta(h, state, noisy chunk, timestep) trained with flow matching.
+
+    vla = VLA(cfg, d_cond=backbone.d, n_tokens=..., state_stats=..., action_stats=...)
+    out = vla.embed(tokens)              # {"h": [B, N, d], "w": [B, d], "z": [B, 128]}
+    loss = vla.flow_loss(h, state, actions, noise, s, mask)
+    actions = vla.predict(tokens, state, generator)   # raw units [B, H, A], 4 Euler steps
+
+States and actions enter the model min-max normalised to [-1, 1] (`state_norm`, `action_norm`,
+whose statistics are saved in the state dict); `predict` returns un-normalised actions.
+The frozen backbone is not a submodule: its tokens come from `Backbone.encode` or the feature
+cache (`rsclviz.train.cache`), so `vla.state_dict()` holds exactly the trained parts.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn as nn
+
+from rsclviz.model.adapter import Adapter
+from rsclviz.model.config import TrainConfig
+from rsclviz.model.dit import ActionDecoder
+from rsclviz.model.flow import euler_sample, fm_loss, interpolate, time_bucket
+from rsclviz.model.normalize import MinMax
+from rsclviz.model.projector import Projector
+
+
+class VLA(nn.Module):
+    def __init__(self, cfg: TrainConfig, d_cond: int, state_min: Any, state_max: Any,
+                 action_min: Any, action_max: Any):
+        super().__init__()
+        self.cfg = cfg
+        self.state_norm = MinMax(torch.as_tensor(state_min), torch.as_tensor(state_max))
+        self.action_norm = MinMax(torch.as_tensor(action_min), torch.as_tensor(action_max))
+        self.state_dim, self.action_dim = self.state_norm.dim, self.action_norm.dim
+        self.d_cond = d_cond
+        self.adapter = Adapter(d_cond, cfg.adapter_layers, cfg.adapter_heads, cfg.adapter_mlp_ratio)
+        self.projector = Projector(d_cond, cfg.projector_hidden, cfg.projection_dim)
+        self.dit = ActionDecoder(cfg, d_cond, self.state_dim, self.action_dim)
+
+    # -- representations ------------------------------------------------------------------------
+    def condition(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Backbone tokens [B, N, d] -> (h [B, N, d], w [B, d])."""
+        return self.adapter(tokens)
+
+    def embed(self, tokens: torch.Tensor) -> dict[str, torch.Tensor]:
+        """{"h": adapter output [B, N, d], "w": summary token [B, d], "z": projector [B, p]}."""
+        h, w = self.adapter(tokens)
+        return {"h": h, "w": w, "z": self.projector(w)}
+
+    # -- action prediction --------------------------------------------------------------------
+    def velocity(self, h: torch.Tensor, state_n: torch.Tensor, x_s: torch.Tensor,
+                 bucket: torch.Tensor) -> torch.Tensor:
+        return self.dit(h, state_n, x_s, bucket)
+
+    def flow_loss(self, h: torch.Tensor, state_n: torch.Tensor, actions_n: torch.Tensor,
+                  noise: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None = None,
+                  denom: torch.Tensor | float | None = None) -> torch.Tensor:
+        """L_FM on normalised states [B, S] and chunks [B, H, A] with times s [B]."""
+        x_s, target = interpolate(actions_n, noise, s)
+        pred = self.velocity(h, state_n, x_s, time_bucket(s, self.cfg.num_timestep_buckets))
+        return fm_loss(pred, target, mask if self.cfg.mask_padded_actions else None, denom)
+
+    @torch.no_grad()
+    def predict(self, tokens: torch.Tensor, state: torch.Tensor,
+                generator: torch.Generator | None = None, normalized: bool = False) -> torch.Tensor:
+        """Action chunk [B, H, A] (raw units unless `normalized`) from tokens and raw states [B, S]."""
+        h, _ = self.adapter(tokens)
+        state_n = self.state_norm(state)
+        noise = torch.randn(tokens.shape[0], self.cfg.horizon, self.action_dim, generator=generator)
+        a = euler_sample(lambda x, b: self.velocity(h, state_n, x, b), noise,
+                         self.cfg.num_inference_steps, self.cfg.num_timestep_buckets)
+        return a if normalized else self.action_norm.inverse(a)
+
+    # -- bookkeeping ----------------------------------------------------------------------------
+    def param_counts(self) -> dict[str, int]:
+        n = lambda m: sum(p.numel() for p in m.parameters() if p.requires_grad)  # noqa: E731
+        return {"adapter": n(self.adapter), "projector": n(self.projector), "dit": n(self.dit),
+                "total": n(self)}
+
+    def meta(self) -> dict[str, Any]:
+        """Constructor arguments other than the config (saved in config.json)."""
+        return {"d_cond": self.d_cond, "state_dim": self.state_dim, "action_dim": self.action_dim}
+
+    @classmethod
+    def from_meta(cls, cfg: TrainConfig, meta: dict[str, Any]) -> "VLA":
+        z_s, z_a = torch.zeros(meta["state_dim"]), torch.zeros(meta["action_dim"])
+        return cls(cfg, meta["d_cond"], z_s, z_s, z_a, z_a)   # statistics come with the weights

@@ -1,0 +1,174 @@
+"""Feature cache: the frozen backbone's tokens for every frame of a dataset, computed once.
+
+    cache = FeatureCache.open_or_build(ds, backbone, root="backbones/quick/cache")
+    cache.tokens            # np.memmap float32 [M, N, d] (rows: episodes in order, then frames)
+    cache.rows              # int64 [M, 2] (episode index, frame index)
+    cache.view_slices, cache.text_slice, cache.status   # status: "hit" | "built" | "rebuilt: <why>"
+
+Layout: ROOT/<key[:20]>/{tokens.npy, rows.npy, meta.json}. The key is a sha256 over the
+dataset's files (contents), the backbone's weights fingerprint and layout, and the cache format.
+meta.json is written last and holds the key, the shapes and the sha256 of tokens.npy and
+rows.npy; a cache whose meta is missing, whose key, shape or checksum disagrees, or that cannot
+be memory-mapped, is rebuilt (never silently used).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rsclviz.errors import RsclvizError
+
+FORMAT = 1
+TOKENS, ROWS, META = "tokens.npy", "rows.npy", "meta.json"
+
+
+def _sha_file(path: Path, h: "hashlib._Hash | None" = None) -> str:
+    hh = h or hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            hh.update(chunk)
+    return hh.hexdigest()
+
+
+def dataset_fingerprint(root: str | os.PathLike) -> str:
+    """sha256 over every (non-hidden) file's relative path and contents under a dataset root."""
+    root = Path(root)
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root)
+        if p.is_file() and not any(part.startswith(".") for part in rel.parts):
+            h.update(str(rel).encode() + b"\0")
+            with open(p, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 22), b""):
+                    h.update(chunk)
+    return h.hexdigest()
+
+
+def cache_key(dataset_fp: str, backbone) -> str:
+    spec = {"format": FORMAT, "dataset": dataset_fp, "backbone": backbone.fingerprint,
+            "kind": backbone.kind, "cameras": list(backbone.cameras), "d": backbone.d}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass
+class FeatureCache:
+    path: Path
+    tokens: np.ndarray
+    rows: np.ndarray
+    view_slices: list[tuple[int, int]]
+    text_slice: tuple[int, int]
+    key: str
+    status: str
+
+    @classmethod
+    def open_or_build(cls, ds, backbone, root: str | os.PathLike, batch: int = 128,
+                      progress: bool = False, build: bool = True) -> "FeatureCache":
+        """Open the cache for (dataset, backbone) under `root`, building it when missing or bad.
+        With build=False a missing or bad cache raises instead (used by non-zero ranks)."""
+        key = cache_key(dataset_fingerprint(ds.root), backbone)
+        path = Path(root) / key[:20]
+        why = cls._check(path, key)
+        if why is None:
+            return cls._open(path, "hit")
+        if not build:
+            raise RsclvizError(f"{path}: feature cache unusable ({why})")
+        status = "built" if why == "missing" else f"rebuilt: {why}"
+        cls.build(ds, backbone, path, key, batch=batch, progress=progress)
+        again = cls._check(path, key)
+        if again is not None:
+            raise RsclvizError(f"{path}: feature cache still invalid after rebuilding ({again})")
+        return cls._open(path, status)
+
+    @staticmethod
+    def _check(path: Path, key: str) -> str | None:
+        """None when the cache at `path` is complete and matches `key`, else the reason."""
+        meta_p = path / META
+        if not meta_p.is_file():
+            return "missing"
+        try:
+            meta = json.loads(meta_p.read_text())
+        except (OSError, json.JSONDecodeError):
+            return "unreadable meta.json"
+        if meta.get("key") != key or meta.get("format") != FORMAT:
+            return "stale (dataset or backbone changed)"
+        for name in (TOKENS, ROWS):
+            p = path / name
+            if not p.is_file():
+                return f"{name} missing"
+            try:
+                arr = np.load(p, mmap_mode="r")
+            except (ValueError, OSError) as e:
+                return f"{name} unreadable ({e})"
+            if list(arr.shape) != meta["shapes"][name]:
+                return f"{name} has shape {list(arr.shape)}, expected {meta['shapes'][name]}"
+            if _sha_file(p) != meta["sha256"][name]:
+                return f"{name} checksum mismatch (corrupt)"
+        return None
+
+    @classmethod
+    def _open(cls, path: Path, status: str) -> "FeatureCache":
+        meta = json.loads((path / META).read_text())
+        return cls(path, np.load(path / TOKENS, mmap_mode="r"), np.load(path / ROWS),
+                   [tuple(s) for s in meta["view_slices"]], tuple(meta["text_slice"]),
+                   meta["key"], status)
+
+    @staticmethod
+    def build(ds, backbone, path: Path, key: str, batch: int = 128, progress: bool = False) -> None:
+        """Encode every frame (all cameras in the backbone's order) and write the cache atomically."""
+        from rsclviz.progress import track
+
+        cams = list(backbone.cameras)
+        missing = [c for c in cams if c not in ds.cameras]
+        if missing:
+            raise RsclvizError(f"{ds.root}: backbone expects cameras {cams}; dataset has {ds.cameras}")
+        n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
+        n_tok = backbone.num_tokens(len(cams))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+        try:
+            tokens = np.lib.format.open_memmap(tmp / TOKENS, mode="w+", dtype=np.float32,
+                                               shape=(n_frames, n_tok, backbone.d))
+            rows = np.zeros((n_frames, 2), dtype=np.int64)
+            at = 0
+            slices: Any = None
+            for i in track(ds.episode_indices, "feature cache", enabled=progress):
+                ep = ds.load_episode(i, images=True, cameras=cams)
+                imgs = np.stack([ep.images[c] for c in cams], axis=1)     # [T, V, H, W, 3]
+                for s in range(0, ep.length, batch):
+                    out = backbone.encode(torch.from_numpy(imgs[s:s + batch]),
+                                          [ep.task] * len(imgs[s:s + batch]))
+                    k = out.tokens.shape[0]
+                    tokens[at:at + k] = out.tokens.numpy()
+                    rows[at:at + k, 0] = i
+                    rows[at:at + k, 1] = np.arange(s, s + k)
+                    at += k
+                    slices = (out.view_slices, out.text_slice)
+            tokens.flush()
+            del tokens
+            np.save(tmp / ROWS, rows)
+            meta = {"format": FORMAT, "key": key, "dataset": os.fspath(ds.root),
+                    "backbone_fingerprint": backbone.fingerprint, "cameras": cams,
+                    "shapes": {TOKENS: [n_frames, n_tok, backbone.d], ROWS: [n_frames, 2]},
+                    "sha256": {TOKENS: _sha_file(tmp / TOKENS), ROWS: _sha_file(tmp / ROWS)},
+                    "view_slices": [list(s) for s in slices[0]], "text_slice": list(slices[1])}
+            (tmp / META).write_text(json.dumps(meta, indent=2) + "\n")
+            old = None
+            if path.exists():
+                old = path.with_name(f".{path.name}.old-{os.getpid()}")
+                os.replace(path, old)
+            os.replace(tmp, path)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise

@@ -1,0 +1,294 @@
+"""The trainer: L = L_FM + lambda * L_RSCL on cached backbone tokens.
+
+    summary = train(data="data/quick", backbone="backbones/quick", out="runs/rscl",
+                    cfg=TrainConfig.for_size("small", rscl=True))
+
+One step (global batch G, this rank's share b = G / world):
+1. rows of the global batch from `global_rows(step)`; the flow-matching times s, noise and the
+   cutoff choices are drawn for all G samples from generators seeded by (seed, step) and sliced,
+   so the run is a function of (config, data, backbone) only: deterministic on one process,
+   resumable without RNG state, and independent of how the batch is split over ranks;
+2. adapter on the tokens -> h, w; on cutoff(tokens) -> w~ only (`Adapter.summarize`); projector
+   -> z, z~ (no second backbone pass: the cutoff acts on the cached tokens);
+3. DiT velocity on x_s; L_FM = masked MSE (padded steps after the episode end excluded);
+4. L_RSCL over the global batch (see `rsclviz.train.distributed` for the gradient bookkeeping);
+5. AdamW (no weight decay on norms and biases), lr warmup 5% + cosine, lambda cosine 1 -> 0.
+
+Outputs in OUT: metrics.jsonl (every logged step), checkpoints (see `checkpoint`), loss_curve.png,
+summary.json, config.json + model.safetensors, and a copy of the backbone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from rsclviz.errors import RsclvizError
+from rsclviz.model.config import TrainConfig
+from rsclviz.model.vla import VLA
+from rsclviz.train import checkpoint as ckpt
+from rsclviz.train.augment import cutoff
+from rsclviz.train.data import TrainData, global_rows
+from rsclviz.train.distributed import DistInfo, all_reduce_sum, barrier, gather_keep_grad, init_from_env
+from rsclviz.train.rscl import rscl_loss, soft_targets
+from rsclviz.train.schedule import lambda_at, lr_at
+
+StepCallback = Callable[[int, dict], None]
+
+
+def make_optimizer(model: nn.Module, cfg: TrainConfig) -> tuple[torch.optim.AdamW, list[list[str]]]:
+    """AdamW with weight decay on weight matrices only (not on norms, biases or 1-d params)."""
+    decay, no_decay, dn, nn_ = [], [], [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        if p.ndim < 2 or "norm" in name or name.endswith(".bias"):
+            no_decay.append(p)
+            nn_.append(name)
+        else:
+            decay.append(p)
+            dn.append(name)
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}],
+                            lr=cfg.lr, betas=(cfg.adam_beta1, cfg.adam_beta2))
+    return opt, [dn, nn_]
+
+
+class TrainStep(nn.Module):
+    """What DDP wraps: one forward of adapter (+ augmented copy), projector and DiT."""
+
+    def __init__(self, vla: VLA):
+        super().__init__()
+        self.vla = vla
+
+    def forward(self, tokens, aug, state_n, x_s, bucket):
+        h, w = self.vla.adapter(tokens)
+        z = z_aug = None
+        if aug is not None:
+            z = self.vla.projector(w)
+            z_aug = z if aug is tokens else self.vla.projector(self.vla.adapter.summarize(aug))
+        return self.vla.velocity(h, state_n, x_s, bucket), z, z_aug
+
+
+def _step_generators(seed: int, step: int) -> tuple[np.random.Generator, torch.Generator, torch.Generator]:
+    ss = np.random.SeedSequence([seed, step, 0xF10])
+    a, b, c = ss.generate_state(3, dtype=np.uint64)
+    return (np.random.default_rng(int(a)), torch.Generator().manual_seed(int(b) >> 1),
+            torch.Generator().manual_seed(int(c) >> 1))
+
+
+def train(data: str | os.PathLike, backbone: str | os.PathLike, out: str | os.PathLike,
+          cfg: TrainConfig, resume: bool = False, cache_dir: str | os.PathLike | None = None,
+          progress: bool = True, callback: StepCallback | None = None,
+          use_cache: bool = True, dist: DistInfo | None = None,
+          resume_steps: int | None = None) -> dict[str, Any]:
+    """Train (or resume) a run; returns the summary (also written to OUT/summary.json on rank 0).
+
+    With `resume`, the run's saved config is used (`cfg` is ignored) except that `resume_steps`,
+    when given, sets a new total step count; a run without a checkpoint yet starts from `cfg`."""
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.io import write_json, write_text
+    from rsclviz.model.backbone import load_backbone
+    from rsclviz.model.flow import interpolate, sample_time, time_bucket, fm_loss
+    from rsclviz.train.cache import FeatureCache
+
+    dist = dist or init_from_env()
+    out = Path(out)
+    ck_dir = ckpt.latest_checkpoint(out) if out.is_dir() else None
+    if not resume and out.is_dir() and (ck_dir is not None or (out / "metrics.jsonl").exists()):
+        raise RsclvizError(f"{out}: a run already exists there (pass --resume to continue it)")
+    if resume and ck_dir is not None:
+        saved = ckpt._read_json(ck_dir / ckpt.CONFIG)
+        cfg = TrainConfig.from_dict(saved["config"], where=str(ck_dir / ckpt.CONFIG))
+        if resume_steps is not None:
+            cfg = cfg.replace(steps=resume_steps)
+    if cfg.batch_size % dist.world:
+        raise RsclvizError(f"batch size {cfg.batch_size} is not divisible by {dist.world} ranks")
+    local_b = cfg.batch_size // dist.world
+    torch.manual_seed(cfg.seed)
+
+    ds = open_dataset(data)
+    bb = load_backbone(backbone)
+    if not bb.cameras:
+        bb.set_cameras(ds.cameras)
+    if use_cache:
+        root = Path(cache_dir) if cache_dir is not None else Path(backbone) / "cache"
+        if dist.is_main:
+            cache = FeatureCache.open_or_build(ds, bb, root, progress=progress)
+        barrier(dist)
+        if not dist.is_main:
+            cache = FeatureCache.open_or_build(ds, bb, root, build=False)
+        tdata = TrainData.from_cache(ds, cache, cfg.horizon)
+        cache_info = {"path": os.fspath(cache.path), "key": cache.key, "status": cache.status}
+    else:
+        tdata = TrainData.from_backbone(ds, bb, cfg.horizon)
+        cache_info = {"path": None, "status": "disabled (re-encoding every batch)"}
+    st, ac = ds.stats or {}, ds.stats or {}
+    if "observation.state" not in st or "action" not in ac:
+        raise RsclvizError(f"{ds.root}: meta/stats.json lacks observation.state / action statistics")
+    vla = VLA(cfg, bb.d, st["observation.state"]["min"], st["observation.state"]["max"],
+              ac["action"]["min"], ac["action"]["max"])
+    opt, names = make_optimizer(vla, cfg)
+    start = 0
+    if resume and ck_dir is not None:
+        state = ckpt.load_training_state(ck_dir, vla, opt)
+        start = int(state["step"])
+    config_json = {"format": ckpt.FORMAT, "config": cfg.to_json(), "model": vla.meta(),
+                   "backbone": {"path": os.fspath(Path(backbone).resolve()), "kind": bb.kind,
+                                "fingerprint": bb.fingerprint, "cameras": bb.cameras, "d": bb.d},
+                   "dataset": {"path": os.fspath(Path(ds.root).resolve()), "cameras": ds.cameras,
+                               "frames": len(tdata)},
+                   "cache": cache_info, "param_counts": vla.param_counts()}
+    metrics_path = out / "metrics.jsonl"
+    log: list[dict] = []
+    if dist.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        if bb.kind == "native" and not (out / "backbone").is_dir():
+            tmpb = out / ".backbone.tmp"
+            shutil.rmtree(tmpb, ignore_errors=True)
+            tmpb.mkdir()
+            for f in ("backbone.json", "backbone.safetensors"):
+                shutil.copyfile(Path(backbone) / f, tmpb / f)
+            os.replace(tmpb, out / "backbone")
+        if start and metrics_path.exists():   # drop lines logged after the checkpoint we resume
+            log = [r for r in map(json.loads, metrics_path.read_text().splitlines()) if r["step"] <= start]
+            write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in log))
+        elif metrics_path.exists():
+            metrics_path.unlink()
+    model: nn.Module = TrainStep(vla)
+    if dist.enabled:
+        model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=not cfg.rscl)
+    model.train()
+
+    first: dict | None = None
+    t0 = time.perf_counter()
+    mf = open(metrics_path, "a") if dist.is_main else None
+    bar, task = None, None
+    if progress and dist.is_main:
+        from rsclviz.progress import make_progress
+        bar = make_progress()
+        bar.start()
+        task = bar.add_task("train" + (" (RS-CL)" if cfg.rscl else ""), total=cfg.steps, completed=start, info="")
+    try:
+        for step in range(start + 1, cfg.steps + 1):
+            np_rng, g_noise, g_aug = _step_generators(cfg.seed, step)
+            rows_g = global_rows(step, cfg.batch_size, len(tdata), cfg.seed)
+            lo = dist.rank * local_b
+            rows = rows_g[lo:lo + local_b]
+            b = tdata.batch(rows)
+            s = sample_time(cfg.batch_size, np_rng, cfg.noise_beta_alpha, cfg.noise_beta_beta,
+                            cfg.noise_s)[lo:lo + local_b]
+            noise = torch.randn(cfg.batch_size, cfg.horizon, vla.action_dim, generator=g_noise)[lo:lo + local_b]
+            state_n = vla.state_norm(b["state"])
+            actions_n = vla.action_norm(b["actions"])
+            x_s, target = interpolate(actions_n, noise, s)
+            bucket = time_bucket(s, cfg.num_timestep_buckets)
+            aug = None
+            if cfg.rscl:
+                if cfg.augmentation == "none":
+                    aug = b["tokens"]
+                else:
+                    aug, _ = cutoff(b["tokens"], cfg.augmentation, tdata.view_slices, cfg.cutoff_ratio,
+                                    g_aug, offset=lo, total=cfg.batch_size)
+            pred, z, z_aug = model(b["tokens"], aug, state_n, x_s, bucket)
+            if cfg.mask_padded_actions:
+                mask = b["valid"]
+                count = float(tdata.valid[rows_g].sum()) * vla.action_dim
+            else:
+                mask = None
+                count = float(cfg.batch_size * cfg.horizon * vla.action_dim)
+            l_fm_local = fm_loss(pred, target, mask, denom=count)     # local share of the global mean
+            lam = lambda_at(step, cfg.steps, cfg.lambda_init, cfg.lambda_schedule) if cfg.rscl else 0.0
+            loss_bw = dist.world * l_fm_local
+            l_rscl = torch.zeros(())
+            if cfg.rscl:
+                zg, zag = gather_keep_grad(z, dist), gather_keep_grad(z_aug, dist)
+                bg = tdata.batch(rows_g) if dist.enabled else b
+                w = soft_targets(cfg.soft_target, cfg.beta, state=vla.state_norm(bg["state"]),
+                                 next_action=vla.action_norm(bg["next_action"]),
+                                 action_seq=vla.action_norm(bg["actions"]), gamma=cfg.dtw_gamma,
+                                 batch=cfg.batch_size)
+                l_rscl = rscl_loss(zg, zag, w, cfg.tau)
+                loss_bw = loss_bw + dist.world * lam * l_rscl
+            lr = lr_at(step, cfg.steps, cfg.lr, cfg.warmup_ratio)
+            for grp in opt.param_groups:
+                grp["lr"] = lr
+            opt.zero_grad(set_to_none=True)
+            loss_bw.backward()
+            opt.step()
+            fm = float(all_reduce_sum(l_fm_local.detach(), dist))
+            rs = float(l_rscl.detach())
+            rec = {"step": step, "loss": fm + lam * rs, "fm": fm, "rscl": rs if cfg.rscl else None,
+                   "lambda": lam, "lr": lr, "time_s": round(time.perf_counter() - t0, 4)}
+            if first is None:
+                first = rec
+            if dist.is_main:
+                if step % cfg.log_every == 0 or step == cfg.steps or step == start + 1:
+                    mf.write(json.dumps(rec) + "\n")
+                    mf.flush()
+                    log.append(rec)
+                if bar is not None:
+                    info = f"fm {fm:.4f}" + (f"  rscl {rs:.3f}  λ {lam:.3f}" if cfg.rscl else "")
+                    bar.update(task, advance=1, info=info)
+                if step % cfg.ckpt_every == 0 or step == cfg.steps:
+                    ckpt.save_checkpoint(out, step, vla, opt, names, config_json,
+                                         {"seed": cfg.seed, "time_s": rec["time_s"]},
+                                         keep=cfg.keep_checkpoints)
+            if callback is not None:
+                callback(step, rec)
+    finally:
+        if bar is not None:
+            bar.stop()
+        if mf is not None:
+            mf.close()
+    barrier(dist)
+    elapsed = time.perf_counter() - t0
+    summary = {"steps": cfg.steps, "resumed_from": start, "time_s": round(elapsed, 2),
+               "steps_per_s": round((cfg.steps - start) / elapsed, 3) if elapsed > 0 else None,
+               "first": first, "last": log[-1] if log else None,
+               "final_fm_mean10": float(np.mean([r["fm"] for r in log[-10:]])) if log else None,
+               "param_counts": vla.param_counts(), "world": dist.world, "cache": cache_info,
+               "rscl": cfg.rscl}
+    if dist.is_main:
+        plot_losses(log, out / "loss_curve.png", title=out.name)
+        write_json(out / "summary.json", summary)
+    summary["vla"] = vla
+    return summary
+
+
+def plot_losses(log: list[dict], path: Path, title: str = "") -> None:
+    """Loss curves (L_FM, L_RSCL, lambda) to a PNG, atomically."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rsclviz.io import atomic_path
+
+    if not log:
+        return
+    steps = [r["step"] for r in log]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    ax.plot(steps, [r["fm"] for r in log], label="L_FM")
+    if any(r.get("rscl") is not None for r in log):
+        ax.plot(steps, [r["rscl"] for r in log], label="L_RSCL")
+        ax2 = ax.twinx()
+        ax2.plot(steps, [r["lambda"] for r in log], "k:", lw=1, label="lambda")
+        ax2.set_ylabel("lambda")
+        ax2.set_ylim(0, max(1.0, max(r["lambda"] for r in log)) * 1.05)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title(title)
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
