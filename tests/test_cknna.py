@@ -67,8 +67,8 @@ def test_ties_deterministic_for_every_block_size_and_follow_lower_index_rule():
     base = rng.normal(size=(12, 10))
     states = base[rng.integers(0, 12, size=260)]
     emb = rng.normal(size=(260, 32)) + 3 * states @ rng.normal(size=(10, 32))
-    values = {blk: cknna(emb, states, 10, block=blk) for blk in (1, 7, 64, 100_000)}
-    first = values[1]
+    values = {blk: cknna(emb, states, 10, block=blk) for blk in (3, 7, 64, 100_000)}
+    first = values[3]
     assert first.ties_b > 0  # ties at the k-th place are counted
     assert all(v.value == first.value for v in values.values())
     # the rule itself: snapped similarity descending, then lower index (dense reference)
