@@ -6,7 +6,8 @@
    arguments is already there; an interrupted generation resumes);
 2. build the reference bundles (raw pixels, ground-truth proprioceptive state) from it into
    OUT/bundles/;
-3. measure both and write OUT/report.json and OUT/report.md.
+3. measure both and write OUT/report.json, OUT/report.md and the figures (measures bars, t-SNE
+   trajectories of the door task coloured by task progress and by scene family).
 
 Until the trainer lands this is the end-to-end main job: it exercises the generator, the LeRobot
 writer and reader, the bundle format and every measure on data made on this machine.
@@ -33,7 +34,8 @@ def _dataset_matches(path: Path, args_json: dict) -> bool:
 
 
 def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, stride: int = 4,
-             seed: int = 0, image_size: int = 96, n_perm: int = 200, progress: bool = True) -> dict:
+             seed: int = 0, image_size: int = 96, n_perm: int = 200, progress: bool = True,
+             projections: tuple[str, ...] = ("tsne",)) -> dict:
     """Run the demo job (see module doc); returns the report dict."""
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.extract import reference_bundle
@@ -62,4 +64,7 @@ def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, st
     report["dataset"] = {"path": os.fspath(data), "episodes": ds.num_episodes,
                          "frames": ds.num_frames, "stride": stride, "generate_args": args.to_json()}
     write_report(out, report)
+    from rsclviz.viz.figures import report_figures
+
+    report_figures(bundles, report, out, methods=projections, seed=seed)
     return report

@@ -36,7 +36,7 @@ def test_from_arrays_and_analyze_write_the_report(tmp_path, capsys):
     rc, bundle = make_bundle(tmp_path)
     assert rc == 0 and bundle.exists()
     out = tmp_path / "rep"
-    rc = main(["analyze", str(bundle), str(bundle), "--out", str(out), "--n-perm", "20", "--n-boot", "100"])
+    rc = main(["analyze", str(bundle), str(bundle), "--out", str(out), "--n-perm", "20", "--n-boot", "100", "--no-figures"])
     assert rc == 0
     rep = json.loads((out / "report.json").read_text())
     assert rep["protocol"]["k_cknna"] == 10 and rep["protocol"]["n_phases"] == 32
@@ -52,7 +52,7 @@ def test_from_arrays_and_analyze_write_the_report(tmp_path, capsys):
     assert "| b |" in (out / "report.md").read_text()
     # deterministic: the same inputs give the same report
     out2 = tmp_path / "rep2"
-    assert main(["analyze", str(bundle), str(bundle), "--out", str(out2), "--n-perm", "20", "--n-boot", "100"]) == 0
+    assert main(["analyze", str(bundle), str(bundle), "--out", str(out2), "--n-perm", "20", "--n-boot", "100", "--no-figures"]) == 0
     assert (out2 / "report.json").read_text().replace("rep2", "rep") == (out / "report.json").read_text()
 
 

@@ -102,9 +102,12 @@ def analyze(
     knn_metric: Annotated[str, typer.Option(help="KNN distance: euclidean or cosine")] = "euclidean",
     n_boot: Annotated[int, typer.Option(help="bootstrap resamples for intervals")] = 1000,
     n_perm: Annotated[int, typer.Option(help="permutations for the CKNNA null")] = 200,
-    seed: Annotated[int, typer.Option(help="seed for bootstrap and permutations")] = 0,
+    seed: Annotated[int, typer.Option(help="seed for bootstrap, permutations and projections")] = 0,
+    figures: Annotated[bool, typer.Option(help="write figures (PNG + PDF) next to the report")] = True,
+    projections: Annotated[str, typer.Option(help="trajectory figures: comma list of tsne, umap, pca, or none")] = "tsne,umap",
+    figure_task: Annotated[Optional[str], typer.Option(help="task (or group id) drawn in trajectory figures; default: the door task, else the first group")] = None,
 ) -> None:
-    """Compute CKNNA, task-phase and scene KNN accuracy for each bundle; write a report."""
+    """Compute CKNNA, task-phase and scene KNN accuracy for each bundle; write a report and figures."""
     from rsclviz.progress import make_progress
     from rsclviz.report import Protocol, build_report, check_measurable, render_markdown, write_report
 
@@ -114,11 +117,19 @@ def analyze(
                         ("--n-boot", n_boot, 1), ("--n-perm", n_perm, 1)):
         if v < lo:
             raise RsclvizError(f"{name} must be >= {lo}, got {v}")
+    methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
+    bad = [m for m in methods if m not in ("tsne", "umap", "pca")]
+    if bad:
+        raise RsclvizError(f"--projections: unknown method(s) {bad}; choose from tsne, umap, pca, none")
     protocol = Protocol(k_cknna=k_cknna, k_knn=k_knn, n_phases=phases, knn_metric=knn_metric,
                         n_boot=n_boot, n_perm=n_perm, seed=seed)
     bundles = [Bundle.load(p) for p in inputs]  # validate everything before any work
     for b in bundles:
         check_measurable(b, protocol)
+        if figures and methods:
+            from rsclviz.viz.figures import task_rows
+
+            task_rows(b, figure_task)  # a bad --figure-task fails before any output
     stages_per = 5
     with make_progress() as progress:
         task = progress.add_task("analyze", total=stages_per * len(bundles), info="")
@@ -132,3 +143,10 @@ def analyze(
     json_path, md_path = write_report(out, report)
     typer.echo(render_markdown(report))
     typer.echo(f"wrote {json_path} and {md_path}")
+    if figures:
+        from rsclviz.viz.figures import report_figures
+
+        paths = report_figures(bundles, report, out, methods=methods, task=figure_task, seed=seed,
+                               n_phases=phases)
+        typer.echo(f"wrote {len(paths)} figure files in {out}: "
+                   + ", ".join(sorted({p.stem for p in paths})))

@@ -175,11 +175,11 @@ def report_figures(bundles: list, report: dict, out_dir: str | os.PathLike,
         return paths
     label = {"tsne": "t-SNE", "umap": "UMAP", "pca": "PCA"}
     first = bundles[0]
-    _task_rows(first, task)  # validate the choice before any projection work
+    task_rows(first, task)  # validate the choice before any projection work
     for method in methods:
         panels = []
         for b, r in zip(bundles, report["representations"]):
-            sel = _task_rows(b, task)
+            sel = task_rows(b, task)
             progress = phase_labels(b.states, b.episode, b.groups, n_phases).progress
             xy = project(b.embeddings[sel], method=method, dim=2, seed=seed)
             panels.append(Panel(r["name"], xy, progress[sel], b.episode[sel],
@@ -190,7 +190,7 @@ def report_figures(bundles: list, report: dict, out_dir: str | os.PathLike,
     return paths
 
 
-def _task_rows(bundle, task: str | None) -> np.ndarray:
+def task_rows(bundle, task: str | None) -> np.ndarray:
     """Row indices of the chosen task group (see `report_figures`)."""
     groups = bundle.groups
     if task is None:

@@ -1,0 +1,47 @@
+import json
+
+import numpy as np
+import pytest
+
+from rsclviz.bundle import Bundle
+from rsclviz.cli import main
+from rsclviz.viz.figures import task_rows
+
+
+def make_bundle(path, seed=0):
+    rng = np.random.default_rng(seed)
+    n_ep, t = 8, 12
+    tt = np.tile(np.linspace(0, 1, t), n_ep)
+    states = np.stack([tt, np.sin(3 * tt), tt ** 2], 1) + 0.01 * rng.normal(size=(n_ep * t, 3))
+    task = np.repeat(np.array(["open the door", "reach"] * (n_ep // 2)), t)
+    scene = np.repeat(np.arange(n_ep) % 4, t)
+    emb = np.concatenate([states, np.eye(4)[scene]], 1) + 0.05 * rng.normal(size=(n_ep * t, 7))
+    b = Bundle(emb, states, np.repeat(np.arange(n_ep), t), np.tile(np.arange(t), n_ep),
+               scene=scene, task=task)
+    b.save(path)
+    return b
+
+
+def test_analyze_writes_png_and_pdf_figures(tmp_path, monkeypatch):
+    monkeypatch.setenv("RSCLVIZ_CACHE", str(tmp_path / "cache"))
+    make_bundle(tmp_path / "a.npz")
+    out = tmp_path / "rep"
+    assert main(["analyze", str(tmp_path / "a.npz"), "--out", str(out), "--projections", "pca",
+                 "--n-perm", "10", "--n-boot", "50"]) == 0
+    for stem in ("measures", "pca_progress", "pca_scene"):
+        png, pdf = out / f"{stem}.png", out / f"{stem}.pdf"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+        assert pdf.read_bytes()[:5] == b"%PDF-"
+    assert json.loads((out / "report.json").read_text())["representations"][0]["n_samples"] == 96
+
+
+def test_task_rows_default_and_errors(tmp_path, capsys):
+    b = make_bundle(tmp_path / "a.npz")
+    assert np.all(b.task[task_rows(b, None)] == "open the door")  # the paper's door task
+    assert np.all(b.task[task_rows(b, "reach")] == "reach")
+    assert main(["analyze", str(tmp_path / "a.npz"), "--out", str(tmp_path / "r"),
+                 "--figure-task", "fly"]) == 2
+    assert "--figure-task 'fly'" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+    assert main(["analyze", str(tmp_path / "a.npz"), "--out", str(tmp_path / "r"),
+                 "--projections", "isomap"]) == 2
