@@ -6,11 +6,23 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
+import torch
 
 from rsclviz.datasets import Episode, write_dataset
 
 CAMERAS = ("front", "wrist")
 TASKS = ("reach the target", "open the door")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models on a shared 2-core machine: one torch thread is 2-8x faster than two (OpenMP
+    threads wait on each other whenever another process holds a core)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def make_episode(i: int, length: int = 40, size: int = 32, seed: int = 0) -> Episode:

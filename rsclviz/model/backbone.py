@@ -246,8 +246,6 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
 
     Returns a summary dict (steps, time_s, first/final loss, parameter count)."""
     from rsclviz.datasets.reader import open_dataset
-    from rsclviz.io import write_json, write_text
-    from rsclviz.progress import make_progress
 
     ds = open_dataset(data)
     if not ds.cameras:
@@ -259,6 +257,17 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
         kw["batch_size"] = batch_size
     cfg = BackboneConfig.for_size(size, **kw)
     torch.manual_seed(seed)
+    torch.set_flush_denormal(True)   # see rsclviz.train.trainer.train; reset below
+    try:
+        return _pretrain(ds, cfg, out, seed, frame_stride, progress)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _pretrain(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int, progress: bool) -> dict[str, Any]:
+    from rsclviz.io import write_json, write_text
+    from rsclviz.progress import make_progress
+
     model = Backbone(cfg)
     head = nn.Sequential(nn.Linear(cfg.d, cfg.d), nn.GELU(), nn.Linear(cfg.d, cfg.proj_dim))
     params = list(model.encoder.parameters()) + list(head.parameters())

@@ -22,8 +22,8 @@ class MinMax(nn.Module):
 
     def __init__(self, lo: torch.Tensor, hi: torch.Tensor):
         super().__init__()
-        lo = torch.as_tensor(lo, dtype=torch.float32).flatten()
-        hi = torch.as_tensor(hi, dtype=torch.float32).flatten()
+        lo = torch.as_tensor(lo, dtype=torch.float32).flatten().clone()
+        hi = torch.as_tensor(hi, dtype=torch.float32).flatten().clone()
         if lo.shape != hi.shape or bool((hi < lo).any()):
             raise RsclvizError(f"min-max statistics disagree: min {lo.tolist()} max {hi.tolist()}")
         self.register_buffer("lo", lo)

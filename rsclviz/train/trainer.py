@@ -94,13 +94,25 @@ def train(data: str | os.PathLike, backbone: str | os.PathLike, out: str | os.Pa
 
     With `resume`, the run's saved config is used (`cfg` is ignored) except that `resume_steps`,
     when given, sets a new total step count; a run without a checkpoint yet starts from `cfg`."""
+    dist = dist or init_from_env()
+    # Denormal floats (tiny Adam moments, small activations) made CPU steps up to 10x slower
+    # here; flushing them to zero is set for the run and reset to torch's default afterwards.
+    torch.set_flush_denormal(True)
+    try:
+        return _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_cache,
+                      dist, resume_steps)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_cache, dist,
+           resume_steps) -> dict[str, Any]:
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.io import write_json, write_text
     from rsclviz.model.backbone import load_backbone
     from rsclviz.model.flow import interpolate, sample_time, time_bucket, fm_loss
     from rsclviz.train.cache import FeatureCache
 
-    dist = dist or init_from_env()
     out = Path(out)
     ck_dir = ckpt.latest_checkpoint(out) if out.is_dir() else None
     if not resume and out.is_dir() and (ck_dir is not None or (out / "metrics.jsonl").exists()):

@@ -1,0 +1,131 @@
+"""The compact VLA: shapes, frozen backbone, flow matching, normalisation, config, HF backbone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rsclviz.errors import RsclvizError
+from rsclviz.model.backbone import Backbone, BackboneConfig, load_backbone, save_backbone
+from rsclviz.model.config import TrainConfig
+from rsclviz.model.flow import euler_sample, interpolate, sample_time, time_bucket
+from rsclviz.model.normalize import MinMax
+from rsclviz.model.vla import VLA
+from test_train_fixtures import one_thread  # noqa: F401
+
+
+def tiny_vla(d_cond=16, **kw):
+    cfg = TrainConfig.for_size("tiny", **kw)
+    return VLA(cfg, d_cond, torch.full((10,), -1.0), torch.ones(10), torch.full((7,), -2.0), torch.full((7,), 2.0))
+
+
+def test_small_size_parameter_count_and_tiny_shapes():
+    cfg = TrainConfig.for_size("small")
+    counts = VLA(cfg, 128, torch.zeros(10), torch.ones(10), torch.zeros(7), torch.ones(7)).param_counts()
+    assert 5e6 <= counts["total"] <= 10e6 and cfg.d_model == 256
+    vla = tiny_vla()
+    tokens = torch.randn(3, 12, 16)
+    out = vla.embed(tokens)
+    assert out["h"].shape == (3, 12, 16) and out["w"].shape == (3, 16)
+    assert out["z"].shape == (3, vla.cfg.projection_dim)
+    assert torch.allclose(vla.adapter.summarize(tokens), out["w"], atol=1e-5)
+    v = vla.velocity(out["h"], torch.zeros(3, 10), torch.zeros(3, 16, 7), torch.tensor([0, 500, 999]))
+    assert v.shape == (3, 16, 7)
+    act = vla.predict(tokens, torch.zeros(3, 10), torch.Generator().manual_seed(0))
+    assert act.shape == (3, 16, 7) and torch.isfinite(act).all()
+
+
+def test_backbone_layout_and_no_gradient_reaches_it():
+    cfg = BackboneConfig.for_size("tiny", cameras=["a", "b", "c"])
+    bb = Backbone(cfg)
+    from rsclviz.model.backbone import freeze
+    freeze(bb)
+    images = torch.randint(0, 255, (2, 3, 40, 40, 3), dtype=torch.uint8)
+    out = bb.encode(images, ["pick up the cube", "open"])
+    k = cfg.grid ** 2
+    assert out.tokens.shape == (2, cfg.text_tokens + 3 * k, cfg.d)
+    assert out.text_slice == (0, cfg.text_tokens)
+    assert out.view_slices == [(cfg.text_tokens + v * k, cfg.text_tokens + (v + 1) * k) for v in range(3)]
+    assert not out.tokens.requires_grad
+    vla = tiny_vla(d_cond=cfg.d)
+    e = vla.embed(out.tokens)
+    loss = vla.flow_loss(e["h"], torch.zeros(2, 10), torch.zeros(2, 16, 7), torch.randn(2, 16, 7),
+                         torch.tensor([0.3, 0.7])) + e["z"].sum()
+    loss.backward()
+    assert all(not p.requires_grad and p.grad is None for p in bb.parameters())
+    assert all(p.grad is not None for p in vla.adapter.parameters())
+
+
+def test_backbone_save_load_roundtrip_and_corruption(tmp_path):
+    bb = Backbone(BackboneConfig.for_size("tiny", cameras=["x"]))
+    save_backbone(bb, tmp_path / "bb")
+    again = load_backbone(tmp_path / "bb")
+    img = torch.randint(0, 255, (1, 1, 32, 32, 3), dtype=torch.uint8)
+    assert torch.equal(bb.encode(img, ["go"]).tokens, again.encode(img, ["go"]).tokens)
+    assert again.fingerprint == bb.fingerprint and again.cameras == ["x"]
+    w = tmp_path / "bb" / "backbone.safetensors"
+    data = bytearray(w.read_bytes())
+    data[-5] ^= 0xFF
+    w.write_bytes(bytes(data))
+    with pytest.raises(RsclvizError, match="sha256"):
+        load_backbone(tmp_path / "bb")
+    (tmp_path / "old.pt").write_bytes(b"\x80\x04")
+    with pytest.raises(RsclvizError, match="pickle"):
+        load_backbone(tmp_path / "old.pt")
+
+
+def test_flow_matching_formulas():
+    rng = np.random.default_rng(0)
+    s = sample_time(200000, rng)
+    assert float(s.max()) <= 1.0 and float(s.min()) > -0.002
+    assert float(s.mean()) == pytest.approx((0.999 - 0.6) / 0.999, abs=3e-3)   # E[Beta(1.5, 1)] = 0.6
+    assert time_bucket(torch.tensor([0.0, 0.5, 0.9999, 1.0, -0.001])).tolist() == [0, 500, 999, 999, 0]
+    a, n = torch.randn(4, 16, 7), torch.randn(4, 16, 7)
+    x, target = interpolate(a, n, torch.tensor([0.0, 1.0, 0.25, 0.5]))
+    assert torch.allclose(x[0], n[0]) and torch.allclose(x[1], a[1])
+    assert torch.allclose(x[2], 0.75 * n[2] + 0.25 * a[2]) and torch.allclose(target, a - n)
+    calls = []
+    out = euler_sample(lambda xx, b: calls.append(b.tolist()) or (a - n), n, steps=4)
+    assert torch.allclose(out, a, atol=1e-5)                       # exact velocity -> exact actions
+    assert [c[0] for c in calls] == [0, 250, 500, 750]
+
+
+def test_minmax_normalisation():
+    norm = MinMax(torch.tensor([0.0, -2.0, 5.0]), torch.tensor([1.0, 2.0, 5.0]))
+    x = torch.tensor([[0.0, -2.0, 5.0], [1.0, 2.0, 5.0], [0.5, 0.0, 5.0]])
+    y = norm(x)
+    assert torch.allclose(y, torch.tensor([[-1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]))
+    assert torch.allclose(norm.inverse(y), x)
+    with pytest.raises(RsclvizError):
+        MinMax.from_stats({"mean": [0]}, "action")
+
+
+def test_config_toml_and_errors(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('size = "tiny"\nsoft_target = "next_action_seq"\ntau = 0.1\n')
+    cfg = TrainConfig.from_toml(p, steps=7)
+    assert (cfg.size, cfg.soft_target, cfg.tau, cfg.steps, cfg.d_model) == ("tiny", "next_action_seq", 0.1, 7, 32)
+    p.write_text("bogus = 1\n")
+    with pytest.raises(RsclvizError, match="bogus"):
+        TrainConfig.from_toml(p)
+    with pytest.raises(RsclvizError, match="augmentation"):
+        TrainConfig.for_size("tiny", augmentation="mixup")
+
+
+def test_hf_siglip_backbone_from_local_dir(tmp_path):
+    transformers = pytest.importorskip("transformers")
+    cfg = transformers.SiglipVisionConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                                          num_attention_heads=2, image_size=32, patch_size=8)
+    torch.manual_seed(0)
+    transformers.SiglipVisionModel(cfg).save_pretrained(tmp_path / "siglip")
+    bb = load_backbone(tmp_path / "siglip", cameras=["front", "wrist"])
+    assert bb.kind == "hf" and bb.d == 32 and bb.cameras == ["front", "wrist"]
+    images = torch.randint(0, 255, (2, 2, 48, 48, 3), dtype=torch.uint8)
+    out = bb.encode(images, ["reach", "open the door"])
+    assert out.tokens.shape == (2, 8 + 2 * 16, 32)
+    assert out.view_slices == [(8, 24), (24, 40)]
+    assert all(not p.requires_grad for p in bb.parameters())
+    again = load_backbone(tmp_path / "siglip", cameras=["front", "wrist"])
+    assert again.fingerprint == bb.fingerprint
+    assert torch.allclose(again.encode(images, ["reach", "open the door"]).tokens, out.tokens)

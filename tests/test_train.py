@@ -1,0 +1,181 @@
+"""The trainer on a 2-episode synthetic dataset: overfitting, outputs, checkpoints, feature cache,
+ablation flags, CLI, Hugging Face backbone."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rsclviz.cli import main
+from rsclviz.datasets.reader import open_dataset
+from rsclviz.errors import RsclvizError
+from rsclviz.model.config import TrainConfig
+from rsclviz.train.cache import FeatureCache
+from rsclviz.train.checkpoint import load_policy
+from rsclviz.train.data import TrainData
+from rsclviz.train.trainer import train
+from test_train_fixtures import make_backbone, make_dataset, one_thread  # noqa: F401
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    data = make_dataset(root / "data")
+    return root, data, make_backbone(root / "bb", data)
+
+
+def tiny(**kw):
+    return TrainConfig.for_size("tiny", **kw)
+
+
+def eval_mse(run, data, cache_root):
+    pol = load_policy(run)
+    ds = open_dataset(data)
+    td = TrainData.from_cache(ds, FeatureCache.open_or_build(ds, pol.backbone, cache_root), 16)
+    b = td.batch(np.arange(len(td)))
+    pred = pol.vla.predict(b["tokens"], b["state"], torch.Generator().manual_seed(0), normalized=True)
+    truth = pol.vla.action_norm(b["actions"])
+    m = b["valid"][..., None].float().expand_as(truth)
+    mean = (truth * m).sum((0, 1)) / m.sum((0, 1))
+    return float(((pred - truth) ** 2 * m).sum() / m.sum()), float(((truth - mean) ** 2 * m).sum() / m.sum())
+
+
+def test_fm_loss_falls_and_tiny_model_overfits(setup):
+    root, data, bb = setup
+    s = train(data, bb, root / "overfit", tiny(rscl=False, steps=400, lr=3e-3, batch_size=16, log_every=20,
+                                                 ckpt_every=400), progress=False)
+    log = [json.loads(x) for x in (root / "overfit" / "metrics.jsonl").read_text().splitlines()]
+    first, last = np.mean([r["fm"] for r in log[:3]]), np.mean([r["fm"] for r in log[-3:]])
+    assert last < 0.35 * first, (first, last)
+    mse, var = eval_mse(root / "overfit", data, bb / "cache")
+    assert mse < 0.3 * var, (mse, var)      # 4 Euler steps reproduce the demonstrations' chunks
+    assert s["rscl"] is False and all(r["rscl"] is None for r in log)
+
+
+def test_run_outputs_checkpoints_and_resume(setup):
+    root, data, bb = setup
+    run = root / "run"
+    s = train(data, bb, run, tiny(steps=4, ckpt_every=2), progress=False)
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in lines] == [1, 2, 3, 4]
+    rec = json.loads(lines[0])
+    assert rec["lambda"] == 1.0 and rec["rscl"] > 0 and rec["loss"] == pytest.approx(rec["fm"] + rec["rscl"])
+    assert (run / "loss_curve.png").read_bytes()[:4] == b"\x89PNG"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.json", "step-00000002",
+                                                                       "step-00000004"]
+    assert not [p for p in run.rglob("*") if ".tmp" in p.name]
+    assert (run / "backbone" / "backbone.safetensors").is_file()
+    pol = load_policy(run)
+    tokens = torch.randn(3, 12, 16)
+    assert torch.allclose(pol.embed(tokens)["z"], s["vla"].embed(tokens)["z"])
+    with pytest.raises(RsclvizError, match="--resume"):
+        train(data, bb, run, tiny(steps=4), progress=False)
+    s2 = train(data, bb, run, tiny(), resume=True, resume_steps=6, progress=False)
+    assert s2["resumed_from"] == 4 and s2["last"]["step"] == 6
+    assert [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()] == list(range(1, 7))
+    old = load_policy(run / "checkpoints" / "step-00000006")
+    assert torch.allclose(old.embed(tokens)["h"], load_policy(run).embed(tokens)["h"])
+
+
+def test_pickle_files_are_refused(setup, tmp_path):
+    (tmp_path / "model.pt").write_bytes(b"\x80\x04K\x01.")
+    with pytest.raises(RsclvizError, match="pickle"):
+        load_policy(tmp_path / "model.pt")
+    with pytest.raises(RsclvizError, match="pickle"):
+        load_policy(tmp_path)
+    (tmp_path / "weights.pkl").write_bytes(b"\x80\x04K\x01.")
+    with pytest.raises(RsclvizError, match="pickle"):
+        load_policy(tmp_path / "weights.pkl")
+
+
+def test_feature_cache_hit_stale_corrupt(setup, tmp_path):
+    root, data, bb_dir = setup
+    from rsclviz.model.backbone import load_backbone
+    ds, bb = open_dataset(data), load_backbone(bb_dir)
+    c = FeatureCache.open_or_build(ds, bb, tmp_path)
+    assert c.status == "built" and c.tokens.shape == (80, bb.num_tokens(2), bb.d)
+    ep = ds.load_episode(1)
+    imgs = np.stack([ep.images[k] for k in bb.cameras], axis=1)[:5]
+    assert np.allclose(c.tokens[40:45], bb.encode(torch.from_numpy(imgs), [ep.task] * 5).tokens.numpy(), atol=1e-6)
+    assert FeatureCache.open_or_build(ds, bb, tmp_path).status == "hit"
+    tok = c.path / "tokens.npy"
+    raw = bytearray(tok.read_bytes())
+    raw[-7] ^= 0x55
+    tok.write_bytes(bytes(raw))
+    assert FeatureCache.open_or_build(ds, bb, tmp_path).status.startswith("rebuilt: tokens.npy checksum")
+    with open(tok, "r+b") as f:
+        f.truncate(tok.stat().st_size // 2)
+    assert FeatureCache.open_or_build(ds, bb, tmp_path).status.startswith("rebuilt: tokens.npy")
+    meta = json.loads((c.path / "meta.json").read_text())
+    (c.path / "meta.json").write_text(json.dumps(meta | {"key": "0" * 64}))
+    assert FeatureCache.open_or_build(ds, bb, tmp_path).status.startswith("rebuilt: stale")
+    other = open_dataset(make_dataset(tmp_path / "other", seed=1))
+    c2 = FeatureCache.open_or_build(other, bb, tmp_path)
+    assert c2.status == "built" and c2.key != c.key
+    td = TrainData.from_backbone(ds, bb, 16)                 # the re-encoding path gives the same tokens
+    assert torch.allclose(td.batch(np.array([3, 50]))["tokens"],
+                          torch.from_numpy(np.asarray(c.tokens[[3, 50]])), atol=1e-6)
+
+
+@pytest.mark.parametrize("flags", [
+    {"soft_target": "none"}, {"soft_target": "next_action"}, {"soft_target": "next_action_seq"},
+    {"augmentation": "token"}, {"augmentation": "feature"}, {"augmentation": "span"},
+    {"augmentation": "none"}, {"lambda_schedule": "constant", "lambda_init": 0.5},
+    {"tau": 0.1, "beta": 0.5, "projection_dim": 8},
+])
+def test_ablation_flags_train(setup, flags, tmp_path):
+    root, data, bb = setup
+    s = train(data, bb, tmp_path / "run", tiny(steps=3, **flags), progress=False)
+    log = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["fm"]) and np.isfinite(r["rscl"]) for r in log)
+    if "lambda_schedule" in flags:
+        assert [r["lambda"] for r in log] == [0.5, 0.5, 0.5]
+    else:
+        assert [r["lambda"] for r in log] == [1.0, 0.5, 0.0]
+    if flags.get("soft_target") == "none" or flags.get("augmentation") == "none":
+        assert log[0]["rscl"] > 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["config"] | flags == \
+        json.loads((tmp_path / "run" / "config.json").read_text())["config"]
+    assert s["first"]["fm"] > 0
+
+
+def test_cli_pretrain_and_train(setup, tmp_path, capsys):
+    root, data, _ = setup
+    assert main(["pretrain-backbone", "--data", str(data), "--out", str(tmp_path / "bb"), "--size", "tiny",
+                 "--steps", "2", "--batch-size", "8"]) == 0
+    assert json.loads((tmp_path / "bb" / "pretrain_summary.json").read_text())["steps"] == 2
+    (tmp_path / "c.toml").write_text('size = "tiny"\naugmentation = "span"\n')
+    args = ["train", "--data", str(data), "--backbone", str(tmp_path / "bb"), "--out", str(tmp_path / "run"),
+            "--steps", "2", "--config", str(tmp_path / "c.toml"), "--no-progress", "--batch-size", "8"]
+    assert main(args) == 0
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
+    assert (cfg["augmentation"], cfg["batch_size"], cfg["steps"], cfg["rscl"]) == ("span", 8, 2, True)
+    capsys.readouterr()
+    assert main(args) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(args[:7] + ["--resume", "--steps", "3", "--no-progress"]) == 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["resumed_from"] == 2
+    assert main(["train", "--data", str(data), "--backbone", str(tmp_path / "bb"), "--out", str(tmp_path / "r2"),
+                 "--no-rscl", "--size", "tiny", "--steps", "1", "--no-progress"]) == 0
+    assert json.loads((tmp_path / "r2" / "config.json").read_text())["config"]["rscl"] is False
+    assert main(["train", "--data", str(data), "--backbone", str(tmp_path / "nope"), "--out",
+                 str(tmp_path / "r3"), "--size", "tiny"]) == 2
+
+
+def test_train_with_hf_backbone(setup, tmp_path):
+    transformers = pytest.importorskip("transformers")
+    root, data, _ = setup
+    cfg = transformers.SiglipVisionConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+                                          num_attention_heads=2, image_size=32, patch_size=8)
+    torch.manual_seed(0)
+    transformers.SiglipVisionModel(cfg).save_pretrained(tmp_path / "siglip")
+    s = train(data, tmp_path / "siglip", tmp_path / "run", tiny(steps=2), cache_dir=tmp_path / "cache",
+              progress=False)
+    assert s["cache"]["status"] == "built" and np.isfinite(s["last"]["fm"])
+    pol = load_policy(tmp_path / "run")
+    assert pol.backbone.kind == "hf" and pol.backbone.cameras == ["front", "wrist"]
+    tokens = pol.encode(np.zeros((1, 2, 32, 32, 3), np.uint8), ["reach"])
+    assert tokens.shape == (1, 8 + 2 * 16, 16) and pol.embed(tokens)["z"].shape == (1, 16)
