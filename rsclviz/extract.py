@@ -9,8 +9,15 @@ from a LeRobot dataset (no model needed):
   the pre-trained VLM plays in the paper).
 
 Samples are every `stride`-th frame of each episode (stride 16 is the paper's window size).
-Checkpoint extraction (the adapter output a policy's action decoder is conditioned on) arrives
-with the trainer.
+
+`checkpoint_bundle` extracts a trained rsclviz policy's representations from the same frames:
+`layer="adapter"` (default) the adapter output h that the action decoder cross-attends to (the
+paper's conditioning representation), `"backbone"` the frozen backbone tokens (the pre-trained
+VLM reference), `"summary"` the summary token w, `"projector"` z; token sequences are pooled
+(`pool="mean"` over tokens, `"flatten"`, or `"summary"` = w for the adapter).
+
+`capture(module, layer_name, batches)` is the generic path for models rsclviz did not train:
+a forward hook on any `torch.nn.Module` by dotted name (see README for GR00T / LeRobot recipes).
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ from rsclviz.bundle import Bundle
 from rsclviz.errors import RsclvizError
 
 REFERENCES = ("proprio", "pixels")
+LAYERS = ("adapter", "backbone", "summary", "projector")
+POOLS = ("mean", "summary", "flatten")
 STATE_KEY = "observation.state"
 
 
@@ -56,7 +65,7 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
     want_images = kind == "pixels"
     if want_images and not dataset.cameras:
         raise RsclvizError(f"{dataset.root}: no camera features for the pixels reference")
-    emb, states, episode, frame, scene, task, group = [], [], [], [], [], [], []
+    emb, states, episode, frame, labels = [], [], [], [], []
     for i in track(eps, f"{kind} bundle", enabled=progress):
         ep = dataset.load_episode(i, images=want_images)
         rows = np.arange(0, ep.length, stride)
@@ -67,16 +76,14 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
             emb.append(np.concatenate(views, axis=1))
         else:
             emb.append(st)
-        meta = dataset.episode_meta(i)
         states.append(st)
         episode.append(np.full(len(rows), i, dtype=np.int64))
         frame.append(rows.astype(np.int64))
-        scene.append(np.full(len(rows), str(meta.get("family_name", meta.get("family", "unknown")))))
-        task.append(np.full(len(rows), ep.task))
-        group.append(np.full(len(rows), str(meta.get("task_name", ep.task))))
+        labels.append(_bundle_labels(dataset, i, rows, ep.task))
     if not emb:
         raise RsclvizError(f"{dataset.root}: no episodes selected")
-    groups = np.unique(np.concatenate(group), return_inverse=True)[1].astype(np.int64)
+    cat = lambda key: np.concatenate([d[key] for d in labels])  # noqa: E731
+    groups = np.unique(cat("group"), return_inverse=True)[1].astype(np.int64)
     has_scene = any("family" in dataset.episode_meta(i) or "family_name" in dataset.episode_meta(i)
                     for i in eps)
     name = {"proprio": "ground-truth proprioceptive state",
@@ -84,7 +91,151 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
     return Bundle(
         embeddings=np.concatenate(emb), states=np.concatenate(states),
         episode=np.concatenate(episode), frame=np.concatenate(frame),
-        scene=np.concatenate(scene) if has_scene else None, task=np.concatenate(task), group=groups,
+        scene=cat("scene") if has_scene else None, task=cat("task"), group=groups,
         meta={"name": name, "source": f"reference:{kind}", "dataset": os.fspath(dataset.root),
               "stride": stride, "pixel_size": pixel_size if want_images else None},
+    )
+
+
+def _bundle_labels(dataset, i: int, rows: np.ndarray, task: str) -> dict:
+    """Per-sample label arrays of episode i's selected rows (shared by every extraction)."""
+    meta = dataset.episode_meta(i)
+    return {"scene": np.full(len(rows), str(meta.get("family_name", meta.get("family", "unknown")))),
+            "task": np.full(len(rows), task),
+            "group": np.full(len(rows), str(meta.get("task_name", task)))}
+
+
+def capture(module, layer_name: str, batches, run=None):
+    """Stack what the submodule `layer_name` of `module` outputs while `run(batch)` is called
+    for each batch (default: `module(batch)` or `module(**batch)` for dicts).
+
+    Runs in eval mode under `torch.inference_mode()`; a tuple/list output keeps its first
+    tensor, a dict output its "last_hidden_state" or first tensor. Returns the outputs
+    concatenated along dim 0 (a torch.Tensor). A name that does not exist fails with the closest
+    existing names.
+    """
+    import difflib
+
+    import torch
+
+    names = dict(module.named_modules())
+    if layer_name not in names:
+        close = difflib.get_close_matches(layer_name, [n for n in names if n], n=5, cutoff=0.4)
+        hint = f"; close matches: {', '.join(close)}" if close else ""
+        raise RsclvizError(f"no module named {layer_name!r} in {type(module).__name__}{hint}")
+    outputs = []
+
+    def first_tensor(out):
+        if isinstance(out, torch.Tensor):
+            return out
+        if isinstance(out, dict):
+            out = out.get("last_hidden_state", next(iter(out.values())))
+            return first_tensor(out)
+        if isinstance(out, (tuple, list)) and out:
+            return first_tensor(out[0])
+        raise RsclvizError(f"{layer_name!r} returned {type(out).__name__}, not a tensor")
+
+    def hook(_mod, _inp, out):
+        outputs.append(first_tensor(out).detach().cpu())
+
+    handle = names[layer_name].register_forward_hook(hook)
+    was_training = module.training
+    module.eval()
+    try:
+        with torch.inference_mode():
+            for batch in batches:
+                if run is not None:
+                    run(batch)
+                elif isinstance(batch, dict):
+                    module(**batch)
+                else:
+                    module(batch)
+    finally:
+        handle.remove()
+        module.train(was_training)
+    if not outputs:
+        raise RsclvizError(f"{layer_name!r} produced no output (no batches, or it never ran)")
+    return torch.cat(outputs, dim=0)
+
+
+def _pool(x, pool: str, w=None):
+    """[B, N, d] -> [B, d'] by mean over tokens, flattening, or the summary token w [B, d]."""
+    if x.ndim == 2:
+        return x
+    if pool == "mean":
+        return x.mean(dim=1)
+    if pool == "flatten":
+        return x.reshape(x.shape[0], -1)
+    if w is None:
+        raise RsclvizError("--pool summary applies to --layer adapter (the summary token)")
+    return w
+
+
+def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", stride: int = 16,
+                      episodes: Iterable[int] | None = None, batch_size: int = 64,
+                      progress: bool = False, backbone=None) -> Bundle:
+    """Embeddings of a trained rsclviz policy (a run dir or checkpoint dir) on `dataset` frames.
+
+    Returns a bundle with embeddings [N, d] (see module doc for layer/pool), states, episode,
+    frame, scene, task, group and provenance (checkpoint hash, layer, pooling, dataset, stride).
+    """
+    import hashlib
+    from pathlib import Path
+
+    import torch
+
+    from rsclviz.progress import track
+    from rsclviz.train.checkpoint import load_policy
+
+    if layer not in LAYERS:
+        raise RsclvizError(f"--layer must be one of {LAYERS}, got {layer!r}")
+    if pool not in POOLS:
+        raise RsclvizError(f"--pool must be one of {POOLS}, got {pool!r}")
+    if pool == "summary" and layer != "adapter":
+        raise RsclvizError("--pool summary applies to --layer adapter (the summary token)")
+    if stride < 1:
+        raise RsclvizError(f"--stride must be >= 1, got {stride}")
+    policy = load_policy(run, backbone=backbone)
+    cams = list(policy.backbone.cameras)
+    missing = [c for c in cams if c not in dataset.cameras]
+    if missing:
+        raise RsclvizError(f"{dataset.root}: lacks the camera(s) {missing} the policy was trained on")
+    eps = list(dataset.episode_indices if episodes is None else episodes)
+    emb, states, episode, frame, labels = [], [], [], [], []
+    policy.vla.eval()
+    with torch.inference_mode():
+        for i in track(eps, f"extract {layer}", enabled=progress):
+            ep = dataset.load_episode(i, images=True, cameras=cams)
+            rows = np.arange(0, ep.length, stride)
+            chunks = []
+            for s0 in range(0, len(rows), batch_size):
+                r = rows[s0:s0 + batch_size]
+                images = np.stack([ep.images[c][r] for c in cams], axis=1)  # [B, V, H, W, 3]
+                tokens = policy.encode(images, [ep.task] * len(r))
+                if layer == "backbone":
+                    chunks.append(_pool(tokens, pool))
+                    continue
+                e = policy.embed(tokens)
+                x = {"adapter": e["h"], "summary": e["w"], "projector": e["z"]}[layer]
+                chunks.append(_pool(x, pool, e["w"]))
+            emb.append(torch.cat(chunks).float().numpy())
+            states.append(np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows])
+            episode.append(np.full(len(rows), i, dtype=np.int64))
+            frame.append(rows.astype(np.int64))
+            labels.append(_bundle_labels(dataset, i, rows, ep.task))
+    if not emb:
+        raise RsclvizError(f"{dataset.root}: no episodes selected")
+    run_dir = Path(run)
+    weights = run_dir / "model.safetensors" if run_dir.is_dir() else run_dir
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16] if weights.is_file() else None
+    rscl = bool(getattr(policy.config, "rscl", False))
+    name = f"{run_dir.name}: {layer}" if layer != "adapter" else run_dir.name
+    cat = lambda key: np.concatenate([d[key] for d in labels])  # noqa: E731
+    return Bundle(
+        embeddings=np.concatenate(emb), states=np.concatenate(states),
+        episode=np.concatenate(episode), frame=np.concatenate(frame), scene=cat("scene"),
+        task=cat("task"), group=np.unique(cat("group"), return_inverse=True)[1].astype(np.int64),
+        meta={"name": name, "source": "checkpoint", "checkpoint": os.fspath(run),
+              "checkpoint_sha256": digest, "layer": layer, "pooling": pool, "rscl": rscl,
+              "dataset": os.fspath(dataset.root), "stride": stride},
     )

@@ -15,9 +15,11 @@ from rsclviz.errors import RsclvizError
 # Importing the command modules registers their commands on `app`.
 from rsclviz.cli import data as _data  # noqa: F401,E402
 from rsclviz.cli import demo as _demo  # noqa: F401,E402
+from rsclviz.cli import extract as _extract  # noqa: F401,E402
 from rsclviz.cli import generate as _generate  # noqa: F401,E402
 from rsclviz.cli import measures as _measures  # noqa: F401,E402
 from rsclviz.cli import train as _train  # noqa: F401,E402
+from rsclviz.cli import view as _view  # noqa: F401,E402
 
 
 def main(argv: list[str] | None = None) -> int:
