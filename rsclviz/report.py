@@ -154,22 +154,30 @@ def build_report(bundles: list[Bundle], protocol: Protocol = Protocol(),
 
 
 def _fmt_acc(entry: dict | None) -> str:
+    """'acc [lo, hi]' in %, or 'mean ± std' over seeds when the entry was aggregated."""
     if not entry:
         return "n/a"
+    if "value_std" in entry:
+        return f"{100 * entry['value']:.1f} ± {100 * entry['value_std']:.1f}"
     lo, hi = entry["ci95"]
     return f"{100 * entry['value']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
-def _fmt(x: float | None, digits: int = 3) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+def _fmt(x: float | None, digits: int = 3, std: float | None = None) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "n/a"
+    return f"{x:.{digits}f}" + ("" if std is None else f" ± {std:.{digits}f}")
 
 
 def render_markdown(report: dict) -> str:
     """The paper-layout table: rows = representations; scene acc., task-progress acc., CKNNA."""
     p = report["protocol"]
+    seeds = report.get("seeds")
     lines = [
         "# rsclviz representation report",
         "",
+        *([f"Mean ± standard deviation over training seeds {seeds}; nulls and chance levels "
+           f"from seed {seeds[0]}.", ""] if seeds else []),
         f"KNN k={p['k_knn']} ({p['knn_metric']}, cross-episode), {p['n_phases']} task phases, "
         f"CKNNA k={p['k_cknna']} against each bundle's states; 95% bootstrap intervals over "
         f"episodes ({p['n_boot']} resamples), CKNNA null from {p['n_perm']} permutations.",
@@ -183,8 +191,8 @@ def render_markdown(report: dict) -> str:
         null_s = f"{_fmt(null['mean'])} (p={null['p_value']:.3f}, {null['mode']})" if null else "n/a"
         lines.append(
             f"| {r['name']} | {r['n_samples']} | {_fmt_acc(r['scene_accuracy'])} | "
-            f"{_fmt_acc(r['phase_accuracy'])} | {_fmt(c['value'])} | "
-            f"{_fmt(c['cross_episode']['value'])} | {null_s} |")
+            f"{_fmt_acc(r['phase_accuracy'])} | {_fmt(c['value'], std=c.get('value_std'))} | "
+            f"{_fmt(c['cross_episode']['value'], std=c['cross_episode'].get('value_std'))} | {null_s} |")
     lines += ["", "Chance levels: majority label of the same candidate pool / guessing at the label "
               "frequencies:", ""]
     for r in report["representations"]:

@@ -18,6 +18,7 @@ from rsclviz.cli import demo as _demo  # noqa: F401,E402
 from rsclviz.cli import extract as _extract  # noqa: F401,E402
 from rsclviz.cli import generate as _generate  # noqa: F401,E402
 from rsclviz.cli import measures as _measures  # noqa: F401,E402
+from rsclviz.cli import pipeline as _pipeline  # noqa: F401,E402
 from rsclviz.cli import train as _train  # noqa: F401,E402
 from rsclviz.cli import view as _view  # noqa: F401,E402
 

@@ -1,0 +1,43 @@
+"""CLI: `rsclviz pipeline` (generate -> pre-train -> train x2 -> extract -> analyze)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from rsclviz.cli.app import app
+from rsclviz.errors import RsclvizError
+
+
+@app.command("pipeline")
+def pipeline(
+    out: Annotated[Path, typer.Option(help="output directory (data, backbone, runs, bundles, report, figures)")],
+    preset: Annotated[str, typer.Option(help="quick (minutes) or paper (the paper's analysis scale)")] = "quick",
+    seeds: Annotated[str, typer.Option(help="training seeds, comma separated")] = "0",
+    size: Annotated[str, typer.Option(help="model size: small (default) or tiny")] = "small",
+    steps: Annotated[Optional[int], typer.Option(help="training steps (default: the trainer's)")] = None,
+    pretrain_steps: Annotated[Optional[int], typer.Option(help="backbone pre-training steps")] = None,
+    stride: Annotated[Optional[int], typer.Option(help="extraction stride (default 4 quick, 16 paper)")] = None,
+    episodes: Annotated[Optional[int], typer.Option(help="override the preset's episode count")] = None,
+    tasks: Annotated[Optional[str], typer.Option(help="override the preset's tasks")] = None,
+    image_size: Annotated[int, typer.Option(help="camera resolution")] = 96,
+    projections: Annotated[str, typer.Option(help="trajectory figures: tsne,umap,pca or none")] = "tsne,umap",
+    workers: Annotated[int, typer.Option(help="generator worker processes")] = 2,
+) -> None:
+    """Reproduce the representation analysis end to end (resumable: rerun to continue)."""
+    from rsclviz.pipeline import PipelineConfig, run_pipeline
+    from rsclviz.report import render_markdown
+
+    try:
+        seed_list = tuple(int(s) for s in seeds.split(",") if s.strip())
+    except ValueError:
+        raise RsclvizError(f"--seeds: expected integers like 0,1,2, got {seeds!r}") from None
+    methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
+    cfg = PipelineConfig(preset=preset, seeds=seed_list, size=size, steps=steps,
+                         pretrain_steps=pretrain_steps, stride=stride, episodes=episodes,
+                         tasks=tasks, image_size=image_size, projections=methods)
+    report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True))
+    typer.echo(render_markdown(report))
+    typer.echo(f"wrote {out / 'report.md'}")
