@@ -12,8 +12,9 @@
   reproducible). numba's compiled code is cached in `NUMBA_CACHE_DIR` (set to
   `<cache dir>/numba` before umap is first imported, unless already set): ~2-4 min on a cold
   cache, ~20 s in a new process at N = 4415 with a warm one.
-- `tsne`: openTSNE (`perplexity=30`, PCA initialisation, `random_state=seed`); FFT-accelerated
-  gradients in 2-D, Barnes-Hut in 3-D (openTSNE's FFT method is 2-D only).
+- `tsne`: openTSNE (`perplexity=30`, PCA initialisation, `random_state=seed`); in 2-D openTSNE
+  picks the gradient method (Barnes-Hut below 10k samples, FFT above), in 3-D Barnes-Hut (its
+  FFT method is 2-D only).
 
 Keyword parameters (`n_neighbors`, `min_dist`, `perplexity`, ...) are passed to the method and
 are part of the cache key. Results are cached under `cache_dir()`: `$RSCLVIZ_CACHE` if set,
@@ -233,5 +234,5 @@ def _tsne(x: np.ndarray, dim: int, seed: int, params: dict[str, Any]) -> np.ndar
     perplexity = min(float(params["perplexity"]), max((n - 1) / 3.0, 1.0))
     tsne = TSNE(n_components=dim, perplexity=perplexity, metric=params["metric"],
                 n_iter=int(params["n_iter"]), initialization="pca", random_state=seed,
-                negative_gradient_method="fft" if dim <= 2 else "bh", n_jobs=1, verbose=False)
+                negative_gradient_method="auto" if dim <= 2 else "bh", n_jobs=1, verbose=False)
     return np.asarray(tsne.fit(x))
