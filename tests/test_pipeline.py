@@ -1,0 +1,72 @@
+"""The pipeline end to end on a tiny setting, and resume after a kill."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+TINY = ["--size", "tiny", "--episodes", "8", "--tasks", "reach,open_door", "--image-size", "32",
+        "--steps", "6", "--pretrain-steps", "3", "--projections", "pca"]
+
+
+def run_cli(out: Path, env: dict, timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *TINY],
+                          capture_output=True, text=True, env=env, timeout=timeout)
+
+
+@pytest.fixture()
+def env(tmp_path):
+    e = dict(os.environ)
+    e["RSCLVIZ_CACHE"] = str(tmp_path / "proj-cache")
+    e["OMP_NUM_THREADS"] = "1"
+    return e
+
+
+def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
+    ref = tmp_path / "ref"
+    done = run_cli(ref, env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rep = json.loads((ref / "report.json").read_text())
+    names = [r["name"] for r in rep["representations"]]
+    assert names == ["pre-trained backbone", "action prediction only", "RS-CL",
+                     "ground-truth proprioceptive state"]
+    for f in ("report.md", "measures.png", "pca_progress.png", "viewer.rrd"):
+        assert (ref / f).exists(), f
+    # a second run skips every stage and gives the same report
+    again = run_cli(ref, env)
+    assert again.returncode == 0 and "[run]" not in again.stderr
+    assert json.loads((ref / "report.json").read_text())["representations"] == rep["representations"]
+
+    # kill a fresh pipeline as soon as its first training stage has finished, then resume
+    out = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *TINY],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    stamp = out / ".stages" / "train-action_only-seed0.json"
+    t0 = time.time()
+    while not stamp.exists() and p.poll() is None and time.time() - t0 < 240:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert stamp.exists() and not (out / "report.json").exists()
+    resumed = run_cli(out, env)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "[skip] data" in resumed.stderr and "[skip] train-action_only-seed0" in resumed.stderr
+    got = json.loads((out / "report.json").read_text())["representations"]
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("source", "meta")} for r in rows]  # noqa: E731
+    assert strip(got) == strip(rep["representations"])
+
+
+def test_pipeline_bad_arguments(tmp_path, capsys):
+    from rsclviz.cli import main
+
+    assert main(["pipeline", "--out", str(tmp_path / "p"), "--preset", "huge"]) == 2
+    assert "--preset must be one of" in capsys.readouterr().err
+    assert main(["pipeline", "--out", str(tmp_path / "p"), "--seeds", "0,0"]) == 2
+    assert "duplicate" in capsys.readouterr().err
