@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -65,11 +66,18 @@ def view(
         ds = open_dataset(data)
     rep = viewer.load_report(report) if report is not None else None
     cams = [c.strip() for c in cameras.split(",") if c.strip()] if cameras else None
-    with make_progress(transient=True) as bar:
-        task = bar.add_task("view", total=None, info="")
-        vd = viewer.prepare(bundles, dataset=ds, report=rep, projection=projection,
-                            n_phases=phases, seed=seed, cameras=cams, jpeg_quality=jpeg_quality,
-                            window=window, status=lambda m: bar.update(task, description=m))
+    if cams and ds is not None:
+        for c in cams:
+            ds.camera_key(c)  # one-line error for an unknown camera, before any work
+    kwargs = dict(dataset=ds, report=rep, projection=projection, n_phases=phases, seed=seed,
+                  cameras=cams, jpeg_quality=jpeg_quality, window=window)
+    if sys.stderr.isatty():  # a status line while projecting / reading frames
+        with make_progress(transient=True) as bar:
+            task = bar.add_task("view", total=None, info="")
+            vd = viewer.prepare(bundles, **kwargs,
+                                status=lambda m: bar.update(task, description=m))
+    else:
+        vd = viewer.prepare(bundles, **kwargs)
     if save is not None:
         viewer.save_recording(vd, save)
         size = save.stat().st_size / 1e6

@@ -28,6 +28,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
@@ -212,7 +213,15 @@ def _pca(x: np.ndarray, dim: int) -> np.ndarray:
 
 
 def _umap(x: np.ndarray, dim: int, seed: int, params: dict[str, Any], root: Path) -> np.ndarray:
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(root / "numba"))
+    if not os.environ.get("NUMBA_CACHE_DIR"):
+        os.environ["NUMBA_CACHE_DIR"] = str(root / "numba")
+        if "numba" in sys.modules:  # numba reads its config at import: make it see the new dir
+            try:
+                from numba.core import config
+
+                config.reload_config()
+            except Exception:  # pragma: no cover - a numba without reload_config
+                pass
     import warnings
 
     with warnings.catch_warnings():  # "Tensorflow not installed; ParametricUMAP unavailable"

@@ -1,0 +1,312 @@
+"""The Rerun viewer: the saved .rrd read back with rerun.chunk.RrdReader (entity paths, rows per
+timeline, values), `rerun rrd verify`, several bundles, no dataset, the CLI (modes, errors,
+atomic writes) and --serve."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rsclviz.bundle import Bundle
+from rsclviz.cli import main
+from rsclviz.datasets.episode import Episode
+from rsclviz.datasets.lerobot_v3 import write_dataset
+from rsclviz.datasets.reader import open_dataset
+from rsclviz.errors import RsclvizError
+from rsclviz.viz import viewer
+from rsclviz.viz.projection import project
+
+pytestmark = pytest.mark.filterwarnings("error::DeprecationWarning")
+
+CAMS = ("front", "wrist")
+STATE_NAMES = ["x", "y", "z", "grip"]
+LENGTHS = (12, 10, 13, 11)
+FAMILIES = ("kitchen", "desk", "kitchen", "desk")
+STRIDE = 2
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("RSCLVIZ_CACHE", str(tmp_path / "cache"))
+
+
+def _frames(e: int, t: int, cam: int) -> np.ndarray:
+    """Smooth, distinct images: a gradient whose level encodes (episode, frame, camera)."""
+    yy, xx = np.mgrid[0:16, 0:16]
+    base = 20 * e + 7 * cam
+    img = np.stack([xx * 8 + base, yy * 8 + 3 * t, np.full_like(xx, 40 + 15 * t)], axis=-1)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("view") / "data"
+    eps = []
+    for e, t in enumerate(LENGTHS):
+        ts = np.linspace(0, 1, t, dtype=np.float32)
+        state = np.stack([ts, ts ** 2 + e, np.sin(3 * ts), np.full(t, 0.1 * e)], 1).astype(np.float32)
+        eps.append(Episode(
+            index=e, task=("open the door" if e % 2 == 0 else "reach"),
+            features={"observation.state": state, "action": np.zeros((t, 2), np.float32)},
+            images={c: np.stack([_frames(e, i, k) for i in range(t)]) for k, c in enumerate(CAMS)},
+            meta={"family_name": FAMILIES[e], "variant": e, "success": e != 3,
+                  "task_name": "open_door" if e % 2 == 0 else "reach"}))
+    write_dataset(root, eps, fps=10, feature_names={"observation.state": STATE_NAMES,
+                                                    "action": ["a0", "a1"]}, progress=False)
+    return root
+
+
+def _bundle(ds_root: Path, out: Path, seed: int = 0, rows: slice = slice(None)) -> Bundle:
+    ds = open_dataset(ds_root)
+    emb, st, ep, fr, sc, task = [], [], [], [], [], []
+    rng = np.random.default_rng(seed)
+    for e in ds.episode_indices:
+        x = ds.load_episode(e, images=False)
+        f = np.arange(0, x.length, STRIDE)[rows]
+        s = x.features["observation.state"][f]
+        st.append(s)
+        emb.append(np.concatenate([s, rng.normal(size=(len(f), 4))], 1))
+        ep.append(np.full(len(f), e))
+        fr.append(f)
+        sc.append(np.full(len(f), FAMILIES[e]))
+        task.append(np.full(len(f), x.task))
+    b = Bundle(np.concatenate(emb), np.concatenate(st), np.concatenate(ep), np.concatenate(fr),
+               scene=np.concatenate(sc), task=np.concatenate(task), meta={"name": out.stem},
+               source=str(out))
+    b.save(out)
+    return Bundle.load(out)
+
+
+@pytest.fixture(scope="module")
+def bundles(dataset_dir, tmp_path_factory):
+    d = tmp_path_factory.mktemp("bundles")
+    return _bundle(dataset_dir, d / "alpha.npz", 0), _bundle(dataset_dir, d / "beta.npz", 1, slice(0, None, 2))
+
+
+def _read(path: Path) -> dict:
+    """{(entity, static): [record batches]} of the .rrd's recording store."""
+    import rerun.chunk as rc
+
+    reader = rc.RrdReader(path)
+    assert len(reader.blueprints()) == 1  # the layout travels with the file
+    out: dict = {}
+    for ch in reader.stream().to_chunks():
+        out.setdefault((ch.entity_path, ch.is_static), []).append(ch.to_record_batch())
+    return out
+
+
+def _column(batches, name: str) -> list:
+    vals = []
+    for rb in batches:
+        if name in rb.schema.names:
+            vals += rb.column(name).to_pylist()
+    return vals
+
+
+def _rows(batches) -> int:
+    return sum(rb.num_rows for rb in batches)
+
+
+def _save(tmp_path, bundles, dataset_dir=None, **kw) -> Path:
+    ds = open_dataset(dataset_dir) if dataset_dir is not None else None
+    data = viewer.prepare(list(bundles), dataset=ds, n_phases=4, **kw)
+    return viewer.save_recording(data, tmp_path / "view.rrd")
+
+
+def test_recording_contents(tmp_path, bundles, dataset_dir):
+    a = bundles[0]
+    path = _save(tmp_path, [a], dataset_dir)
+    got = _read(path)
+    n = a.n
+    ents = {e for e, _ in got}
+    expected = {"/alpha/phase", "/alpha/phase/cloud", "/alpha/scene", "/alpha/scene/cloud",
+                "/alpha/episode", "/alpha/episode/cloud", "/alpha/trajectories", "/alpha/current",
+                "/alpha/current_episode", "/info", "/camera/front", "/camera/wrist",
+                *(f"/state/{s}" for s in STATE_NAMES)}
+    assert expected <= ents
+
+    # static clouds: the 3-D projection, class ids from phases / scenes / episodes
+    xyz = project(a.embeddings, "pca", 3)
+    cloud = got[("/alpha/phase/cloud", True)]
+    np.testing.assert_allclose(np.array(_column(cloud, "Points3D:positions")[0]), xyz, rtol=1e-6)
+    scene_ids = np.array(_column(got[("/alpha/scene/cloud", True)], "Points3D:class_ids")[0])
+    np.testing.assert_array_equal(scene_ids, (a.scene == "kitchen").astype(int))  # desk=0, kitchen=1
+    ep_ids = np.array(_column(got[("/alpha/episode/cloud", True)], "Points3D:class_ids")[0])
+    np.testing.assert_array_equal(ep_ids, a.episode)
+    ctx = _column(got[("/alpha/scene", True)], "AnnotationContext:context")[0][0]
+    assert [c["class_description"]["info"]["label"] for c in ctx] == ["desk", "kitchen"]
+    strips = _column(got[("/alpha/trajectories", True)], "LineStrips3D:strips")[0]
+    assert [len(s) for s in strips] == [int((a.episode == e).sum()) for e in range(4)]
+
+    # the current sample: one row per sample on both timelines, positions = the projection
+    cur = got[("/alpha/current", False)]
+    assert _rows(cur) == n
+    assert _column(cur, "sample") == list(range(n))
+    starts = np.cumsum([0, *LENGTHS[:-1]])
+    assert _column(cur, "frame") == (starts[a.episode] + a.frame).tolist()
+    np.testing.assert_allclose(np.concatenate(_column(cur, "Points3D:positions")), xyz, rtol=1e-6)
+    assert _rows(got[("/alpha/current_episode", False)]) == 4
+
+    # one JPEG per sample and camera, showing that sample's dataset frame
+    from PIL import Image
+
+    for k, cam in enumerate(CAMS):
+        blobs = _column(got[(f"/camera/{cam}", False)], "EncodedImage:blob")
+        assert len(blobs) == n
+        assert _column(got[(f"/camera/{cam}", True)], "EncodedImage:media_type") == [["image/jpeg"]]
+        for i in (0, n // 2, n - 1):
+            img = np.asarray(Image.open(io.BytesIO(bytes(blobs[i][0]))))
+            ref = _frames(int(a.episode[i]), int(a.frame[i]), k)
+            assert np.abs(img.astype(int) - ref).mean() < 6
+
+    # states: one scalar row per sample, equal to the bundle's states
+    for j, s in enumerate(STATE_NAMES):
+        sc = got[(f"/state/{s}", False)]
+        assert _column(sc, "sample") == list(range(n))
+        np.testing.assert_allclose(np.concatenate(_column(sc, "Scalars:scalars")), a.states[:, j], rtol=1e-6)
+    # info: one markdown document per episode with task and scene
+    texts = _column(got[("/info", False)], "TextDocument:text")
+    assert len(texts) == 4 and "open the door" in texts[0][0] and "kitchen" in texts[0][0]
+    assert "success: no" in texts[3][0]
+
+
+def test_rerun_rrd_verify(tmp_path, bundles, dataset_dir):
+    path = _save(tmp_path, bundles, dataset_dir)
+    rerun = Path(sys.executable).parent / "rerun"
+    r = subprocess.run([str(rerun), "rrd", "verify", str(path)], capture_output=True, text=True,
+                       timeout=120, env={**os.environ, "RERUN_ANALYTICS": "off"})
+    assert r.returncode == 0, r.stderr
+    assert "without error" in r.stdout + r.stderr
+
+
+def test_two_bundles_share_the_time_cursor(tmp_path, bundles, dataset_dir):
+    a, b = bundles  # b holds every other sample of a
+    got = _read(_save(tmp_path, [a, b], dataset_dir))
+    assert _column(got[("/alpha/current", False)], "sample") == list(range(a.n))
+    # b's rows sit at the union sample of their (episode, frame)
+    key = {(int(e), int(f)): i for i, (e, f) in enumerate(zip(a.episode, a.frame))}
+    assert _column(got[("/beta/current", False)], "sample") == [key[(int(e), int(f))] for e, f in zip(b.episode, b.frame)]
+    np.testing.assert_allclose(np.concatenate(_column(got[("/beta/current", False)], "Points3D:positions")),
+                               project(b.embeddings, "pca", 3), rtol=1e-6)
+    assert len(_column(got[("/camera/front", False)], "EncodedImage:blob")) == a.n  # cameras once
+    assert {"/beta/phase/cloud", "/beta/trajectories"} <= {e for e, _ in got}
+
+
+def test_without_dataset_and_with_report(tmp_path, bundles):
+    a = bundles[0]
+    report = {"representations": [{"name": "x", "source": a.source,
+                                   "cknna": {"value": 0.5, "cross_episode": {"value": 0.25}},
+                                   "phase_accuracy": {"value": 0.8, "ci95": [0.7, 0.9]},
+                                   "scene_accuracy": None}]}
+    rp = tmp_path / "report.json"
+    rp.write_text(json.dumps(report))
+    data = viewer.prepare([a], report=viewer.load_report(rp), n_phases=4)
+    got = _read(viewer.save_recording(data, tmp_path / "v.rrd"))
+    assert not any(e.startswith("/camera") for e, _ in got)
+    assert {f"/state/s{j}" for j in range(4)} <= {e for e, _ in got}  # no dataset: generic names
+    text = _column(got[("/info", False)], "TextDocument:text")[0][0]
+    assert "0.500 (0.250)" in text and "80.0% [70.0, 90.0]" in text
+    frames = _column(got[("/alpha/current", False)], "frame")
+    assert frames == sorted(frames) and len(set(frames)) == a.n  # global frame index still unique
+
+
+def test_cli_save(tmp_path, bundles, dataset_dir, capsys):
+    out = tmp_path / "out" / "v.rrd"
+    assert main(["view", bundles[0].source, bundles[1].source, "--data", str(dataset_dir),
+                 "--save", str(out), "--phases", "4", "--cameras", "wrist"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    got = _read(out)
+    assert "/camera/wrist" in {e for e, _ in got} and "/camera/front" not in {e for e, _ in got}
+    assert [p.name for p in out.parent.iterdir()] == ["v.rrd"]
+
+
+@pytest.mark.parametrize("args, message", [
+    ([], "choose exactly one of"),
+    (["--save", "X.rrd", "--serve"], "got --save and --serve"),
+    (["--save", "X.txt"], "must end in .rrd"),
+    (["--save", "X.rrd", "--projection", "mds"], "unknown 'mds'"),
+    (["--save", "X.rrd", "--cameras", "nope", "--data", "DATA"], "no camera 'nope'"),
+    (["--save", "X.rrd", "--report", "missing.json"], "no such report"),
+])
+def test_cli_errors_one_line(tmp_path, bundles, dataset_dir, capsys, args, message):
+    args = [a.replace("X.", str(tmp_path / "X.")).replace("DATA", str(dataset_dir)) for a in args]
+    assert main(["view", bundles[0].source, *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not list(tmp_path.glob("X*"))
+
+
+def test_cli_spawn_without_display(bundles, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert main(["view", bundles[0].source, "--spawn"]) == 2
+    assert "--spawn needs a display" in capsys.readouterr().err
+
+
+def test_dataset_mismatch_is_one_line(tmp_path, dataset_dir):
+    b = Bundle(np.zeros((3, 2), np.float32), np.zeros((3, 2), np.float32), np.array([7, 7, 7]),
+               np.array([0, 1, 2]), source=str(tmp_path / "b.npz"))
+    b.save(tmp_path / "b.npz")
+    with pytest.raises(RsclvizError, match="has no episode 7"):
+        viewer.prepare([b], dataset=open_dataset(dataset_dir))
+    b2 = Bundle(np.zeros((2, 2), np.float32), np.zeros((2, 2), np.float32), np.array([1, 1]),
+                np.array([0, 50]))
+    with pytest.raises(RsclvizError, match="episode 1 has 10 frames"):
+        viewer.prepare([b2], dataset=open_dataset(dataset_dir))
+
+
+def test_save_is_atomic(tmp_path, bundles, monkeypatch):
+    data = viewer.prepare([bundles[0]], n_phases=4)
+    out = tmp_path / "out" / "v.rrd"
+    out.parent.mkdir()
+    out.write_bytes(b"old")
+
+    def boom(rec, d):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(viewer, "log_view", boom)
+    with pytest.raises(RuntimeError):
+        viewer.save_recording(data, out)
+    assert out.read_bytes() == b"old" and [p.name for p in out.parent.iterdir()] == ["v.rrd"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_cli_serve_prints_a_url_that_answers(tmp_path, bundles):
+    grpc, web = _free_port(), _free_port()
+    viewer.prepare([bundles[0]], n_phases=4)  # phases into the (shared) cache: no JIT in the child
+    proc = subprocess.Popen([sys.executable, "-m", "rsclviz", "view", bundles[0].source, "--serve",
+                             "--phases", "4", "--grpc-port", str(grpc), "--web-port", str(web)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "RERUN_ANALYTICS": "off"})
+    try:
+        line = ""
+        deadline = time.time() + 120
+        while "open http" not in line and time.time() < deadline:
+            line = proc.stdout.readline()
+            if not line and proc.poll() is not None:
+                pytest.fail(f"view --serve exited: {proc.stderr.read()}")
+        url = line.split("open ", 1)[1].strip()
+        assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F")
+        assert str(grpc) in url
+        with urllib.request.urlopen(url, timeout=30) as r:
+            assert r.status == 200 and b"<html" in r.read(2000).lower()
+    finally:
+        proc.terminate()
+        proc.wait(30)
