@@ -239,3 +239,61 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
               "checkpoint_sha256": digest, "layer": layer, "pooling": pool, "rscl": rscl,
               "dataset": os.fspath(dataset.root), "stride": stride},
     )
+
+
+def is_checkpoint(path) -> bool:
+    """A training run or checkpoint directory (it holds config.json and model.safetensors)."""
+    from pathlib import Path
+
+    p = Path(path)
+    return p.is_dir() and (p / "config.json").is_file()
+
+
+def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None = None,
+                    stride: int = 16, progress: bool = False) -> list[Bundle]:
+    """The bundles to analyze, in the paper's row order: the pre-trained backbone reference,
+    then each input (a bundle .npz, or a checkpoint extracted on `data` at its adapter output),
+    then the ground-truth state reference.
+
+    references None = automatic: "backbone" when a checkpoint is among the inputs and "proprio"
+    when `data` is given; an explicit tuple must be satisfiable (else RsclvizError).
+    """
+    from pathlib import Path
+
+    from rsclviz.datasets.reader import open_dataset
+
+    ckpts = [p for p in inputs if is_checkpoint(p)]
+    for p in inputs:
+        if not Path(p).exists():
+            raise RsclvizError(f"{p}: no such file or directory")
+        if not is_checkpoint(p) and not Path(p).is_file():
+            raise RsclvizError(f"{p}: neither a bundle (.npz) nor a checkpoint directory (config.json)")
+    if ckpts and data is None:
+        raise RsclvizError(f"{ckpts[0]}: a checkpoint input needs --data (the dataset to extract on)")
+    auto = references is None
+    refs = (("backbone",) if ckpts else ()) + (("proprio",) if data is not None else ()) if auto \
+        else tuple(references)
+    unknown = [r for r in refs if r not in ("backbone", "proprio")]
+    if unknown:
+        raise RsclvizError(f"--references: unknown {unknown}; choose from backbone, proprio, none")
+    if "backbone" in refs and not ckpts:
+        raise RsclvizError("--references backbone needs a checkpoint input (its frozen backbone)")
+    if "proprio" in refs and data is None:
+        raise RsclvizError("--references proprio needs --data")
+    ds = open_dataset(data) if data is not None else None
+    out: list[Bundle] = []
+    if "backbone" in refs:
+        b = checkpoint_bundle(ckpts[0], ds, layer="backbone", stride=stride, progress=progress)
+        out.append(_renamed(b, "pre-trained backbone"))
+    for p in inputs:
+        out.append(checkpoint_bundle(p, ds, stride=stride, progress=progress) if is_checkpoint(p)
+                   else Bundle.load(p))
+    if "proprio" in refs:
+        out.append(reference_bundle(ds, "proprio", stride=stride, progress=progress))
+    return out
+
+
+def _renamed(b: Bundle, name: str) -> Bundle:
+    import dataclasses
+
+    return dataclasses.replace(b, meta={**b.meta, "name": name})

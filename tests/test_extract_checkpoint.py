@@ -82,3 +82,26 @@ def test_extract_cli(run, capsys):
     (root / "weights.pt").write_bytes(b"\x80\x04")
     assert main(["extract", str(root / "weights.pt"), "--data", str(data), "--out", str(root / "x.npz")]) == 2
     assert not (root / "x.npz").exists()
+
+
+def test_analyze_checkpoint_inputs_with_references(run, tmp_path, monkeypatch):
+    import json
+
+    monkeypatch.setenv("RSCLVIZ_CACHE", str(tmp_path / "cache"))
+    root, data = run
+    out = tmp_path / "rep"
+    assert main(["analyze", str(root / "run"), "--data", str(data), "--out", str(out), "--stride", "2",
+                 "--k-cknna", "5", "--k-knn", "3", "--n-perm", "10", "--n-boot", "50", "--no-figures"]) == 0
+    rows = json.loads((out / "report.json").read_text())["representations"]
+    assert [r["name"] for r in rows] == ["pre-trained backbone", "run", "ground-truth proprioceptive state"]
+    assert rows[1]["meta"]["layer"] == "adapter" and rows[0]["meta"]["layer"] == "backbone"
+
+
+def test_analyze_input_errors(run, tmp_path, capsys):
+    root, data = run
+    assert main(["analyze", str(root / "run"), "--out", str(tmp_path / "r")]) == 2
+    assert "needs --data" in capsys.readouterr().err
+    assert main(["analyze", str(root / "h.npz") if (root / "h.npz").exists() else str(root / "run"),
+                 "--data", str(data), "--references", "vlm", "--out", str(tmp_path / "r")]) == 2
+    assert "--references" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

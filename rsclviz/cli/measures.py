@@ -94,8 +94,11 @@ def bundle_info(path: Annotated[Path, typer.Argument(help="bundle (.npz)")]) -> 
 
 @app.command("analyze")
 def analyze(
-    inputs: Annotated[list[Path], typer.Argument(help="embedding bundles (.npz)")],
-    out: Annotated[Path, typer.Option(help="output directory (report.json, report.md)")],
+    inputs: Annotated[list[Path], typer.Argument(help="embedding bundles (.npz) and/or checkpoints (run dirs)")],
+    out: Annotated[Path, typer.Option(help="output directory (report.json, report.md, figures)")],
+    data: Annotated[Optional[Path], typer.Option(help="dataset to extract checkpoints (and the state reference) on")] = None,
+    references: Annotated[Optional[str], typer.Option(help="reference rows: backbone,proprio (default: those available) or none")] = None,
+    stride: Annotated[int, typer.Option(help="extraction stride for checkpoint inputs and references")] = 16,
     k_cknna: Annotated[int, typer.Option("--k-cknna", help="neighbours for CKNNA")] = 10,
     k_knn: Annotated[int, typer.Option("--k-knn", help="neighbours for KNN accuracy")] = 5,
     phases: Annotated[int, typer.Option(help="task-phase classes")] = 32,
@@ -107,7 +110,10 @@ def analyze(
     projections: Annotated[str, typer.Option(help="trajectory figures: comma list of tsne, umap, pca, or none")] = "tsne,umap",
     figure_task: Annotated[Optional[str], typer.Option(help="task (or group id) drawn in trajectory figures; default: the door task, else the first group")] = None,
 ) -> None:
-    """Compute CKNNA, task-phase and scene KNN accuracy for each bundle; write a report and figures."""
+    """Compute CKNNA, task-phase and scene KNN accuracy for each input; write a report and figures.
+
+    Inputs are bundles or checkpoints (extracted on --data at the adapter output); with --data
+    the pre-trained backbone and the ground-truth state are added as reference rows."""
     from rsclviz.progress import make_progress
     from rsclviz.report import Protocol, build_report, check_measurable, render_markdown, write_report
 
@@ -123,7 +129,11 @@ def analyze(
         raise RsclvizError(f"--projections: unknown method(s) {bad}; choose from tsne, umap, pca, none")
     protocol = Protocol(k_cknna=k_cknna, k_knn=k_knn, n_phases=phases, knn_metric=knn_metric,
                         n_boot=n_boot, n_perm=n_perm, seed=seed)
-    bundles = [Bundle.load(p) for p in inputs]  # validate everything before any work
+    from rsclviz.extract import analysis_inputs
+
+    refs = None if references is None else tuple(
+        r.strip() for r in references.split(",") if r.strip() and r.strip() != "none")
+    bundles = analysis_inputs(inputs, data=data, references=refs, stride=stride, progress=True)
     for b in bundles:
         check_measurable(b, protocol)
         if figures and methods:
