@@ -54,7 +54,8 @@ def dataset_dir(tmp_path_factory) -> Path:
     eps = []
     for e, t in enumerate(LENGTHS):
         ts = np.linspace(0, 1, t, dtype=np.float32)
-        state = np.stack([ts, ts ** 2 + e, np.sin(3 * ts), np.full(t, 0.1 * e)], 1).astype(np.float32)
+        state = np.stack([ts, ts ** 2 + e, np.sin(3 * ts), np.full(t, 0.1 * e)], 1)
+        state = state.astype(np.float32)
         eps.append(Episode(
             index=e, task=("open the door" if e % 2 == 0 else "reach"),
             features={"observation.state": state, "action": np.zeros((t, 2), np.float32)},
@@ -90,7 +91,8 @@ def _bundle(ds_root: Path, out: Path, seed: int = 0, rows: slice = slice(None)) 
 @pytest.fixture(scope="module")
 def bundles(dataset_dir, tmp_path_factory):
     d = tmp_path_factory.mktemp("bundles")
-    return _bundle(dataset_dir, d / "alpha.npz", 0), _bundle(dataset_dir, d / "beta.npz", 1, slice(0, None, 2))
+    return (_bundle(dataset_dir, d / "alpha.npz", 0),
+            _bundle(dataset_dir, d / "beta.npz", 1, slice(0, None, 2)))  # every other sample
 
 
 def _read(path: Path) -> dict:
@@ -195,8 +197,9 @@ def test_two_bundles_share_the_time_cursor(tmp_path, bundles, dataset_dir):
     assert _column(got[("/alpha/current", False)], "sample") == list(range(a.n))
     # b's rows sit at the union sample of their (episode, frame)
     key = {(int(e), int(f)): i for i, (e, f) in enumerate(zip(a.episode, a.frame))}
-    assert _column(got[("/beta/current", False)], "sample") == [key[(int(e), int(f))] for e, f in zip(b.episode, b.frame)]
-    np.testing.assert_allclose(np.concatenate(_column(got[("/beta/current", False)], "Points3D:positions")),
+    beta = got[("/beta/current", False)]
+    assert _column(beta, "sample") == [key[(int(e), int(f))] for e, f in zip(b.episode, b.frame)]
+    np.testing.assert_allclose(np.concatenate(_column(beta, "Points3D:positions")),
                                project(b.embeddings, "pca", 3), rtol=1e-6)
     assert len(_column(got[("/camera/front", False)], "EncodedImage:blob")) == a.n  # cameras once
     assert {"/beta/phase/cloud", "/beta/trajectories"} <= {e for e, _ in got}

@@ -542,7 +542,7 @@ def log_view(rec: Any, data: ViewData) -> None:
         media_type=["text/markdown"] * len(ep_start)))
 
 
-def _stream(data: ViewData) -> Any:
+def _stream() -> Any:
     import rerun as rr
 
     return rr.RecordingStream(APP_ID, send_properties=True)
@@ -556,9 +556,11 @@ def save_recording(data: ViewData, path: str | os.PathLike) -> Path:
     if path.is_dir():
         raise RsclvizError(f"{path}: is a directory")
     with atomic_path(path, suffix=".rrd") as tmp:
-        rec = _stream(data)
-        rec.save(tmp, default_blueprint=blueprint(data))
+        rec = _stream()
+        rec.save(tmp)
         try:
+            # active at once, even where a viewer remembers another layout for this app id
+            rec.send_blueprint(blueprint(data), make_active=True, make_default=True)
             log_view(rec, data)
             rec.flush()
         finally:
@@ -575,7 +577,7 @@ def serve_recording(data: ViewData, grpc_port: int = 9876, web_port: int = 9090,
 
     import rerun as rr
 
-    rec = _stream(data)
+    rec = _stream()
     try:
         uri = rec.serve_grpc(grpc_port=grpc_port, default_blueprint=blueprint(data))
     except Exception as e:  # e.g. the port is taken
@@ -612,12 +614,13 @@ def spawn_recording(data: ViewData, port: int = 9876) -> None:
     if not has_display():
         raise RsclvizError("--spawn needs a display (DISPLAY/WAYLAND_DISPLAY are not set); "
                            "use --save FILE.rrd or --serve instead")
-    rec = _stream(data)
+    rec = _stream()
     try:
-        rec.spawn(port=port, default_blueprint=blueprint(data))
+        rec.spawn(port=port)
     except Exception as e:
         raise RsclvizError(f"--spawn: cannot start the Rerun viewer ({e})") from None
     try:
+        rec.send_blueprint(blueprint(data), make_active=True, make_default=True)
         log_view(rec, data)
         rec.flush()
     finally:
