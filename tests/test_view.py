@@ -313,3 +313,17 @@ def test_cli_serve_prints_a_url_that_answers(tmp_path, bundles):
     finally:
         proc.terminate()
         proc.wait(30)
+
+
+def test_bundle_missing_an_episode_and_scenes(tmp_path, bundles):
+    a = bundles[0]
+    keep = np.flatnonzero(a.episode != 2)
+    sub = Bundle(a.embeddings[keep], a.states[keep], a.episode[keep], a.frame[keep],
+                 meta={"name": "sub"}, source=str(tmp_path / "sub.npz"))
+    data = viewer.prepare([a, sub], n_phases=4)
+    got = _read(viewer.save_recording(data, tmp_path / "v.rrd"))
+    ents = {e for e, _ in got}
+    assert "/sub/phase/cloud" in ents and "/sub/scene/cloud" not in ents and "/alpha/scene/cloud" in ents
+    strips = _column(got[("/sub/current_episode", False)], "LineStrips3D:strips")
+    assert [len(s[0]) for s in strips] == [int((sub.episode == e).sum()) for e in range(4)]
+    assert len(strips[2][0]) == 0  # the episode it lacks: an empty strip, not the previous one
