@@ -44,6 +44,20 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     assert again.returncode == 0 and "[run]" not in again.stderr
     assert json.loads((ref / "report.json").read_text())["representations"] == rep["representations"]
 
+    # the analysis scripts run on the pipeline's outputs and write their tables and figures
+    root = Path(__file__).resolve().parent.parent
+    for script, extra in (("knn_phase_table.py", []), ("representation_table.py", []),
+                          ("cknna_figure.py", []), ("tsne_figure.py", ["--method", "pca"]),
+                          ("ablation_augmentation.py", ["--steps", "2"])):
+        r = subprocess.run([sys.executable, str(root / "analyses" / script), "--run", str(ref),
+                            "--out", str(tmp_path / "analyses"), *extra],
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, (script, r.stderr[-2000:])
+    table = (tmp_path / "analyses" / "knn_phase_table.md").read_text()
+    assert "| RS-CL |" in table and "paper" in table
+    assert (tmp_path / "analyses" / "ablation_augmentation.md").read_text().count("cutoff") >= 4
+    assert (tmp_path / "analyses" / "tsne" / "pca_progress.png").exists()
+
     # kill a fresh pipeline as soon as its first training stage has finished, then resume
     out = tmp_path / "killed"
     p = subprocess.Popen([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *TINY],

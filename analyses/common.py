@@ -1,0 +1,65 @@
+"""Shared helpers of the analysis scripts: find a pipeline's outputs, write markdown tables.
+
+Every script reads the outputs of `rsclviz pipeline` (default `runs/quick`; `--run DIR`) and
+writes its table (markdown) and figure (PNG + PDF) into `analyses/out/` (`--out DIR`). The
+paper's numbers are printed next to ours as anchors, never used to tune anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+ROWS = ("pre-trained backbone", "action prediction only", "RS-CL", "ground-truth proprioceptive state")
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--run", type=Path, default=ROOT / "runs" / "quick",
+                    help="output directory of `rsclviz pipeline` (default runs/quick)")
+    ap.add_argument("--out", type=Path, default=ROOT / "analyses" / "out")
+    return ap
+
+
+def load_report(run: Path) -> dict:
+    path = run / "report.json"
+    if not path.is_file():
+        sys.exit(f"{path}: not found; run `rsclviz pipeline --preset quick --out {run}` first")
+    return json.loads(path.read_text())
+
+
+def rows_by_name(report: dict) -> dict[str, dict]:
+    return {r["name"]: r for r in report["representations"]}
+
+
+def pct(entry: dict | None) -> str:
+    if not entry:
+        return "n/a"
+    if "value_std" in entry:
+        return f"{100 * entry['value']:.1f} ± {100 * entry['value_std']:.1f}"
+    lo, hi = entry["ci95"]
+    return f"{100 * entry['value']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def write_markdown(path: Path, title: str, header: list[str], rows: list[list[str]], notes: list[str]) -> None:
+    from rsclviz.io import write_text
+
+    lines = [f"# {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines += [""] + [f"- {n}" for n in notes]
+    write_text(path, "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"\nwrote {path}")
+
+
+def provenance(report: dict, run: Path) -> str:
+    p = report.get("pipeline", {})
+    ds = p.get("dataset", {})
+    seeds = report.get("seeds") or p.get("config", {}).get("seeds")
+    return (f"measured on {run} ({ds.get('episodes', '?')} episodes, stride {ds.get('stride', '?')}, "
+            f"training seeds {seeds}); 95% bootstrap intervals over episodes")
