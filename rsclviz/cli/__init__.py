@@ -15,6 +15,7 @@ from rsclviz.errors import RsclvizError
 # Importing the command modules registers their commands on `app`.
 from rsclviz.cli import data as _data  # noqa: F401,E402
 from rsclviz.cli import demo as _demo  # noqa: F401,E402
+from rsclviz.cli import evaluate as _evaluate  # noqa: F401,E402
 from rsclviz.cli import extract as _extract  # noqa: F401,E402
 from rsclviz.cli import generate as _generate  # noqa: F401,E402
 from rsclviz.cli import measures as _measures  # noqa: F401,E402

@@ -1,0 +1,50 @@
+"""CLI: `rsclviz evaluate` (closed-loop success rate of a checkpoint in the MuJoCo tasks)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from rsclviz.cli.app import app
+from rsclviz.errors import RsclvizError
+
+
+@app.command("evaluate")
+def evaluate(
+    checkpoint: Annotated[str, typer.Argument(help="training run / checkpoint directory, or 'zero' (the zero-action policy)")],
+    task: Annotated[str, typer.Option(help="open_door, pick_place or reach")] = "pick_place",
+    episodes: Annotated[int, typer.Option(help="evaluation episodes")] = 50,
+    families: Annotated[Optional[str], typer.Option(help="scene families (ids or names), default all")] = None,
+    held_out_scenes: Annotated[bool, typer.Option(help="scene variants never used for training data")] = False,
+    seed: Annotated[int, typer.Option(help="seed of the evaluation initial states")] = 0,
+    workers: Annotated[int, typer.Option(help="rollout worker processes")] = 2,
+    execute: Annotated[int, typer.Option(help="actions executed per predicted chunk of 16")] = 16,
+    out: Annotated[Optional[Path], typer.Option(help="output directory for eval.json")] = None,
+) -> None:
+    """Roll the policy out from the expert's randomized initial states and score it."""
+    from rsclviz.evaluate import evaluate as run_eval
+    from rsclviz.evaluate import write_eval
+    from rsclviz.sim.plan import parse_list
+    from rsclviz.sim.scenes import FAMILIES
+
+    fams: tuple[int, ...] = tuple(range(len(FAMILIES)))
+    if families:
+        items = parse_list(families, "families")
+        try:
+            fams = tuple(int(f) if f.isdigit() else list(FAMILIES).index(f) for f in items)
+        except ValueError:
+            raise RsclvizError(f"--families: unknown family in {families!r} (ids 0-{len(FAMILIES) - 1} "
+                               f"or {', '.join(FAMILIES)})") from None
+        if any(not 0 <= f < len(FAMILIES) for f in fams):
+            raise RsclvizError(f"--families: ids must be in 0..{len(FAMILIES) - 1}")
+    res = run_eval(checkpoint, task, episodes=episodes, families=fams, held_out=held_out_scenes,
+                   seed=seed, workers=workers, execute=execute)
+    lo, hi = res["ci95"]
+    typer.echo(f"{task}: {res['successes']}/{res['episodes']} = {100 * res['success_rate']:.1f}% "
+               f"(95% Wilson [{100 * lo:.1f}, {100 * hi:.1f}]), mean length {res['mean_length']:.0f} steps")
+    for name, f in res["per_family"].items():
+        typer.echo(f"  {name}: {f['successes']}/{f['episodes']}")
+    if out is not None:
+        typer.echo(f"wrote {write_eval(out, res)}")

@@ -1,0 +1,227 @@
+"""Closed-loop evaluation: run a policy in the MuJoCo tasks and score it with the generator's
+success criteria.
+
+Episodes. Evaluation episode i of (task, seed) has a randomized initial state from its own seed
+stream (`SeedSequence([seed, i, EVAL_STREAM])`, disjoint from the generator's training seeds),
+so two checkpoints are always scored on the identical set of initial states. Scene families
+cycle over `families`; the scene variant is the generator's variant of episode i for generator
+seed 0 (the scenes of the default datasets) or, with `held_out`, a variant from a range the
+generator never uses (new textures, lighting, distractors).
+
+Policy. GR00T-N1.5-style action chunking: at each re-plan the policy sees the camera views and
+the state, predicts a chunk of H = 16 actions with 4 Euler flow-matching steps, and the first
+`execute` actions (default all 16) are executed before it re-plans. An episode ends at the
+first step where the task's success criterion holds, or at the task's time limit.
+
+Reported (eval.json): success rate with a 95% Wilson interval, per scene family, and per
+episode: seed, family, variant, success, length.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from rsclviz.errors import RsclvizError
+
+EVAL_STREAM = 7_919  # an entropy word of the evaluation seed stream (the generator uses none)
+HELD_OUT_BASE = 10 ** 12  # held-out variants start here; generated ones are < seed * 1e6 + E
+TIME_LIMIT = {"open_door": 180, "pick_place": 180, "reach": 140}  # control steps (20 Hz)
+
+
+@dataclass(frozen=True)
+class EvalEpisode:
+    index: int
+    task: str
+    family: int
+    variant: int
+    seed: int
+
+
+def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def eval_episodes(task: str, episodes: int, families: tuple[int, ...], seed: int = 0,
+                  held_out: bool = False) -> list[EvalEpisode]:
+    """The evaluation episodes (see module doc); identical for every checkpoint."""
+    from rsclviz.sim.plan import episode_variant
+    from rsclviz.sim.tasks import TASK_NAMES
+
+    if task not in TASK_NAMES:
+        raise RsclvizError(f"--task: unknown task {task!r} (choose from {', '.join(TASK_NAMES)})")
+    if episodes < 1:
+        raise RsclvizError(f"--episodes must be >= 1, got {episodes}")
+    out = []
+    for i in range(episodes):
+        s = int(np.random.SeedSequence([int(seed), i, EVAL_STREAM]).generate_state(1)[0])
+        variant = HELD_OUT_BASE + int(seed) * 10 ** 6 + i if held_out else episode_variant(0, i)
+        out.append(EvalEpisode(i, task, int(families[i % len(families)]), int(variant), s))
+    return out
+
+
+Policy = Callable[[dict[str, np.ndarray], dict[str, np.ndarray], str], np.ndarray]
+"""A policy maps (images {camera: uint8 [H, W, 3]}, observation, instruction) -> actions [K, 7]."""
+
+
+def rollout(policy: Policy, ep: EvalEpisode, image_size: int = 96, time_limit: int | None = None,
+            cameras: tuple[str, ...] | None = None, record: bool = False) -> dict[str, Any]:
+    """Run one episode; returns {success, length, ...} (+ the trajectory when `record`)."""
+    from rsclviz.sim.env import TaskEnv
+    from rsclviz.sim.model import CAMERAS
+
+    cams = tuple(cameras or CAMERAS)
+    env = TaskEnv(ep.task, ep.family, ep.variant, ep.seed, image_size=image_size, cameras=cams)
+    limit = time_limit or TIME_LIMIT[ep.task]
+    obs = env.reset()
+    success, t = False, 0
+    states, actions, frames = [obs["state"]], [], []
+    try:
+        while t < limit and not success:
+            images = env.render()
+            if record:
+                frames.append(images)
+            chunk = np.asarray(policy(images, obs, env.instruction), dtype=np.float64)
+            if chunk.ndim != 2 or chunk.shape[1] != 7 or len(chunk) == 0:
+                raise RsclvizError(f"policy returned actions of shape {chunk.shape}, expected [K, 7]")
+            for a in chunk:
+                obs = env.step(a)
+                t += 1
+                actions.append(a)
+                states.append(obs["state"])
+                success = bool(env.success()[0])
+                if success or t >= limit:
+                    break
+    finally:
+        env.close()
+    out = {**asdict(ep), "success": success, "length": t}
+    if record:
+        out["trajectory"] = {"states": np.array(states), "actions": np.array(actions), "frames": frames}
+    return out
+
+
+def checkpoint_policy(run: str | os.PathLike, execute: int = 16, seed: int = 0) -> Policy:
+    """A `Policy` from a trained rsclviz checkpoint: re-plan every `execute` steps."""
+    import torch
+
+    from rsclviz.train.checkpoint import load_policy
+
+    pol = load_policy(run)
+    cams = list(pol.backbone.cameras)
+    calls = [0]
+
+    def act(images, obs, instruction):
+        missing = [c for c in cams if c not in images]
+        if missing:
+            raise RsclvizError(f"the environment does not render the camera(s) {missing}")
+        img = np.stack([images[c] for c in cams])[None]  # [1, V, H, W, 3]
+        with torch.inference_mode():
+            tokens = pol.encode(img, [instruction])
+            state = torch.as_tensor(obs["state"], dtype=torch.float32)[None]
+            chunk = pol.predict(tokens, state, seed=seed * 100_003 + calls[0])
+        calls[0] += 1
+        return chunk[0, :execute].numpy()
+
+    return act
+
+
+def zero_policy(images, obs, instruction) -> np.ndarray:
+    """Holds still with the gripper open (the floor any trained policy must beat)."""
+    return np.zeros((16, 7))
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(run: str, execute: int, seed: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    _WORKER["policy"] = zero_policy if run == "zero" else checkpoint_policy(run, execute, seed)
+
+
+def _work(args: tuple[EvalEpisode, int]) -> dict[str, Any]:
+    ep, image_size = args
+    return rollout(_WORKER["policy"], ep, image_size=image_size)
+
+
+def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tuple[int, ...] = (0, 1, 2, 3),
+             held_out: bool = False, seed: int = 0, workers: int = 2, image_size: int | None = None,
+             execute: int = 16, progress: bool = True) -> dict[str, Any]:
+    """Score a checkpoint (or `run="zero"`, the zero-action policy) on `episodes` episodes."""
+    from rsclviz.progress import track
+
+    if run != "zero":
+        from rsclviz.train.checkpoint import load_policy
+
+        pol = load_policy(run)  # fail fast on a bad checkpoint, and learn its camera size
+        size = image_size or _trained_image_size(pol.info)
+    else:
+        size = image_size or 96
+    if not 1 <= execute <= 16:
+        raise RsclvizError(f"--execute must be in 1..16, got {execute}")
+    specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
+    jobs = [(ep, size) for ep in specs]
+    if workers <= 1:
+        _init_worker(str(run), execute, seed)
+        results = [_work(j) for j in track(jobs, f"evaluate {task}", enabled=progress)]
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(run), execute, seed)) as pool:
+            results = list(track(pool.imap(_work, jobs), f"evaluate {task}", total=len(jobs),
+                                 enabled=progress))
+    return summarize(results, run=str(run), task=task, held_out=held_out, seed=seed, execute=execute,
+                     image_size=size)
+
+
+def _trained_image_size(info: dict) -> int:
+    """The camera resolution of the training dataset (96 when it cannot be read)."""
+    try:
+        from rsclviz.datasets.reader import open_dataset
+
+        ds = open_dataset(info["dataset"]["path"])
+        return int(ds.camera_resolution(ds.cameras[0])[0])
+    except (KeyError, IndexError, RsclvizError):
+        return 96
+
+
+def summarize(results: list[dict[str, Any]], **protocol: Any) -> dict[str, Any]:
+    """eval.json content from per-episode results."""
+    from rsclviz.sim.scenes import FAMILIES
+
+    n = len(results)
+    k = sum(r["success"] for r in results)
+    per_family = {}
+    for f in sorted({r["family"] for r in results}):
+        rs = [r for r in results if r["family"] == f]
+        kf = sum(r["success"] for r in rs)
+        per_family[FAMILIES[f]] = {"episodes": len(rs), "successes": kf, "success_rate": kf / len(rs),
+                                   "ci95": list(wilson(kf, len(rs)))}
+    return {"protocol": {**protocol, "time_limit": TIME_LIMIT[protocol["task"]], "horizon": 16,
+                         "euler_steps": 4},
+            "episodes": n, "successes": k, "success_rate": k / n if n else float("nan"),
+            "ci95": list(wilson(k, n)), "per_family": per_family,
+            "mean_length": float(np.mean([r["length"] for r in results])) if n else None,
+            "per_episode": results}
+
+
+def write_eval(out: str | os.PathLike, result: dict[str, Any]) -> Path:
+    from rsclviz.io import write_json
+
+    path = Path(out) / "eval.json"
+    write_json(path, result)
+    return path
