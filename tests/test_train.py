@@ -71,6 +71,12 @@ def test_run_outputs_checkpoints_and_resume(setup):
     pol = load_policy(run)
     tokens = torch.randn(3, 12, 16)
     assert torch.allclose(pol.embed(tokens)["z"], s["vla"].embed(tokens)["z"])
+    e = pol.embed_dataset(open_dataset(data), cache_root=bb / "cache", stride=4)
+    assert e["h_mean"].shape == (20, 16) and e["w"].shape == (20, 16) and e["z"].shape == (20, 16)
+    assert list(e["frame"][:10]) == [0, 4, 8, 12, 16, 20, 24, 28, 32, 36] and list(e["episode"][9:11]) == [0, 1]
+    c = FeatureCache.open_or_build(open_dataset(data), pol.backbone, bb / "cache")
+    direct = pol.embed(torch.from_numpy(np.asarray(c.tokens[[0, 4]])))
+    assert np.allclose(e["w"][:2], direct["w"].numpy(), atol=1e-6)
     with pytest.raises(RsclvizError, match="--resume"):
         train(data, bb, run, tiny(steps=4), progress=False)
     s2 = train(data, bb, run, tiny(), resume=True, resume_steps=6, progress=False)

@@ -19,6 +19,7 @@ def pretrain_backbone_cmd(
     steps: Annotated[Optional[int], typer.Option(help="SimCLR steps (default: the size's preset)")] = None,
     batch_size: Annotated[Optional[int], typer.Option(help="frames per SimCLR batch")] = None,
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
+    threads: Annotated[int, typer.Option(help="torch threads")] = 1,
 ) -> None:
     """Self-supervised (SimCLR) pre-training of the frozen backbone on camera frames only."""
     from rsclviz.errors import RsclvizError
@@ -26,7 +27,8 @@ def pretrain_backbone_cmd(
 
     if (out / META).exists():
         raise RsclvizError(f"{out}: a backbone already exists there")
-    summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed)
+    summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
+                                threads=threads)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 
@@ -44,6 +46,7 @@ def train_cmd(
     config: Annotated[Optional[Path], typer.Option(help="flat TOML file of TrainConfig fields")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="continue from OUT's last checkpoint")] = False,
     size: Annotated[Optional[str], typer.Option(help="model size: tiny or small")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="torch threads per process (default 1)")] = None,
     cache_dir: Annotated[Optional[Path], typer.Option(help="feature cache root (default BACKBONE/cache)")] = None,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="no progress bar")] = False,
 ) -> None:
@@ -53,7 +56,8 @@ def train_cmd(
     from rsclviz.model.config import TrainConfig
     from rsclviz.train.trainer import train
 
-    flags = {"rscl": rscl, "steps": steps, "batch_size": batch_size, "seed": seed, "size": size}
+    flags = {"rscl": rscl, "steps": steps, "batch_size": batch_size, "seed": seed, "size": size,
+             "threads": threads}
     flags = {k: v for k, v in flags.items() if v is not None}
     if config is not None:
         cfg = TrainConfig.from_toml(config, **flags)

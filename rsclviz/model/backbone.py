@@ -55,7 +55,7 @@ class BackboneConfig:
     # SimCLR pre-training
     proj_dim: int = 64
     temperature: float = 0.2
-    steps: int = 300
+    steps: int = 200
     batch_size: int = 128
     lr: float = 1e-3
     seed: int = 0
@@ -241,8 +241,10 @@ def _load_frames(ds, cameras: list[str], stride: int) -> torch.Tensor:
 
 def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str = "small",
                       steps: int | None = None, batch_size: int | None = None, seed: int = 0,
-                      frame_stride: int = 1, progress: bool = True) -> dict[str, Any]:
+                      frame_stride: int = 1, progress: bool = True, threads: int = 1) -> dict[str, Any]:
     """SimCLR-pre-train a backbone on the dataset's camera frames and save it to `out`.
+
+    `threads`: torch threads during pre-training (1: steadier than 2 on a shared 2-core machine).
 
     Returns a summary dict (steps, time_s, first/final loss, parameter count)."""
     from rsclviz.datasets.reader import open_dataset
@@ -258,10 +260,13 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     cfg = BackboneConfig.for_size(size, **kw)
     torch.manual_seed(seed)
     torch.set_flush_denormal(True)   # see rsclviz.train.trainer.train; reset below
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
     try:
         return _pretrain(ds, cfg, out, seed, frame_stride, progress)
     finally:
         torch.set_flush_denormal(False)
+        torch.set_num_threads(n_threads)
 
 
 def _pretrain(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int, progress: bool) -> dict[str, Any]:

@@ -62,7 +62,7 @@ class TrainConfig:
     lambda_init: float = 1.0
     lambda_schedule: str = "cosine"   # cosine (lambda_init -> 0) | constant
     # -- optimisation ------------------------------------------------------------------------
-    steps: int = 200
+    steps: int = 200                  # the default: < 4 min for "small" on quick, shared 2 cores
     batch_size: int = 64              # global batch (split over ranks in distributed runs)
     lr: float = 1e-4
     adam_beta1: float = 0.95
@@ -70,9 +70,11 @@ class TrainConfig:
     weight_decay: float = 1e-5
     warmup_ratio: float = 0.05
     seed: int = 0
+    threads: int = 1                  # torch threads per process (see README: 1 is faster and
+    #                                   steadier than 2 when other processes share the 2 cores)
     # -- bookkeeping -------------------------------------------------------------------------
     log_every: int = 1
-    ckpt_every: int = 50
+    ckpt_every: int = 100
     keep_checkpoints: int = 2
     extra: dict[str, Any] = field(default_factory=dict)  # free-form provenance, not used
 
@@ -132,7 +134,7 @@ class TrainConfig:
             bad(f"lambda_schedule must be one of {LAMBDA_SCHEDULES}, got {self.lambda_schedule!r}")
         for name in ("steps", "batch_size", "d_model", "dit_layers", "horizon", "projection_dim",
                      "projector_hidden", "log_every", "ckpt_every", "num_inference_steps",
-                     "num_timestep_buckets", "keep_checkpoints"):
+                     "num_timestep_buckets", "keep_checkpoints", "threads"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 bad(f"{name} must be a positive integer, got {v!r}")

@@ -44,8 +44,6 @@ def init_from_env() -> DistInfo:
     local = int(os.environ.get("LOCAL_RANK", rank))
     if not tdist.is_initialized():
         tdist.init_process_group("gloo", rank=rank, world_size=world)
-    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
     return DistInfo(rank, world, local)
 
 
@@ -69,14 +67,6 @@ def all_reduce_sum(x: torch.Tensor, info: DistInfo) -> torch.Tensor:
 def barrier(info: DistInfo) -> None:
     if info.enabled:
         tdist.barrier()
-
-
-def broadcast_object(obj, info: DistInfo):
-    if not info.enabled:
-        return obj
-    box = [obj]
-    tdist.broadcast_object_list(box, src=0)
-    return box[0]
 
 
 def shutdown(info: DistInfo) -> None:

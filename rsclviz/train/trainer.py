@@ -98,11 +98,13 @@ def train(data: str | os.PathLike, backbone: str | os.PathLike, out: str | os.Pa
     # Denormal floats (tiny Adam moments, small activations) made CPU steps up to 10x slower
     # here; flushing them to zero is set for the run and reset to torch's default afterwards.
     torch.set_flush_denormal(True)
+    threads = torch.get_num_threads()
     try:
         return _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_cache,
                       dist, resume_steps)
     finally:
         torch.set_flush_denormal(False)
+        torch.set_num_threads(threads)
 
 
 def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_cache, dist,
@@ -125,6 +127,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
     if cfg.batch_size % dist.world:
         raise RsclvizError(f"batch size {cfg.batch_size} is not divisible by {dist.world} ranks")
     local_b = cfg.batch_size // dist.world
+    torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
     ds = open_dataset(data)
