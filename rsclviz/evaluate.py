@@ -87,7 +87,7 @@ def rollout(policy: Policy, ep: EvalEpisode, image_size: int = 96, time_limit: i
     env = TaskEnv(ep.task, ep.family, ep.variant, ep.seed, image_size=image_size, cameras=cams)
     limit = time_limit or TIME_LIMIT[ep.task]
     obs = env.reset()
-    success, t = False, 0
+    success, t, final = False, 0, {}
     states, actions, frames = [obs["state"]], [], []
     try:
         while t < limit and not success:
@@ -102,12 +102,14 @@ def rollout(policy: Policy, ep: EvalEpisode, image_size: int = 96, time_limit: i
                 t += 1
                 actions.append(a)
                 states.append(obs["state"])
-                success = bool(env.success()[0])
+                success, info = env.success()
+                success = bool(success)
                 if success or t >= limit:
                     break
+        final = {k: float(v) for k, v in env.success()[1].items()}
     finally:
         env.close()
-    out = {**asdict(ep), "success": success, "length": t}
+    out = {**asdict(ep), "success": success, "length": t, "final": final}
     if record:
         out["trajectory"] = {"states": np.array(states), "actions": np.array(actions), "frames": frames}
     return out

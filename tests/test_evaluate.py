@@ -1,0 +1,65 @@
+"""The closed-loop scorer: expert actions succeed, zero actions fail, outcomes are seeded."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rsclviz.cli import main
+from rsclviz.evaluate import eval_episodes, rollout, summarize, wilson, zero_policy
+from rsclviz.sim.rollout import simulate
+
+
+def replay_policy(actions: np.ndarray):
+    """Plays back a fixed action sequence, 16 actions per call (open loop)."""
+    pos = [0]
+
+    def act(images, obs, instruction):
+        chunk = actions[pos[0]:pos[0] + 16]
+        pos[0] += len(chunk)
+        return chunk if len(chunk) else np.zeros((16, 7))
+
+    return act
+
+
+@pytest.mark.parametrize("task", ["reach", "pick_place", "open_door"])
+def test_expert_actions_succeed_and_zero_actions_fail(task):
+    ep = eval_episodes(task, 1, (1,), seed=3)[0]
+    expert = simulate(task, ep.seed)  # the scripted expert from the same initial state
+    assert expert.success
+    ok = rollout(replay_policy(expert.features["action"]), ep, image_size=32)
+    assert ok["success"] and ok["length"] <= len(expert.features["action"])
+    bad = rollout(zero_policy, ep, image_size=32)
+    assert not bad["success"] and bad["length"] > len(expert.features["action"])
+
+
+def test_episodes_are_fixed_by_the_seed_and_held_out_scenes_are_new():
+    a = eval_episodes("reach", 6, (0, 1, 2, 3), seed=0)
+    assert a == eval_episodes("reach", 6, (0, 1, 2, 3), seed=0)
+    assert a != eval_episodes("reach", 6, (0, 1, 2, 3), seed=1)
+    assert [e.family for e in a] == [0, 1, 2, 3, 0, 1]
+    held = eval_episodes("reach", 6, (0, 1, 2, 3), seed=0, held_out=True)
+    assert [e.seed for e in held] == [e.seed for e in a]  # same initial states, new scenes
+    assert all(h.variant >= 10 ** 12 for h in held) and all(e.variant < 10 ** 6 for e in a)
+
+
+def test_wilson_interval_and_summary():
+    lo, hi = wilson(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-3)
+    lo, hi = wilson(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-3) and hi == pytest.approx(0.7634, abs=1e-3)
+    res = [{"index": i, "family": i % 2, "success": i < 3, "length": 10 + i} for i in range(6)]
+    s = summarize(res, task="reach")
+    assert s["successes"] == 3 and s["success_rate"] == 0.5
+    assert s["per_family"]["wide_tabletop"]["successes"] == 2
+
+
+def test_cli_zero_policy_writes_eval_json(tmp_path, capsys):
+    assert main(["evaluate", "zero", "--task", "reach", "--episodes", "2", "--workers", "1",
+                 "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "eval.json").read_text())
+    assert res["successes"] == 0 and len(res["per_episode"]) == 2
+    assert main(["evaluate", "zero", "--task", "fly"]) == 2
+    assert "--task" in capsys.readouterr().err
