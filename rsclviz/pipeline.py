@@ -145,7 +145,12 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
 
     # 2. backbone (frozen "VLM", self-supervised on the camera frames only)
     backbone = out / "backbone"
-    bb_inputs = {"data": gen_inputs, "size": cfg.size, "steps": cfg.pretrain_steps}
+    from rsclviz.model.backbone import BackboneConfig
+
+    # the effective settings, so a changed default re-runs the stage instead of reusing it
+    bb_inputs = {"data": gen_inputs, "size": cfg.size,
+                 "config": asdict(BackboneConfig.for_size(
+                     cfg.size, **({"steps": cfg.pretrain_steps} if cfg.pretrain_steps else {})))}
 
     def stage_backbone():
         import shutil
