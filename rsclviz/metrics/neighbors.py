@@ -292,11 +292,15 @@ def _candidate_search(xp, p, metric, ex, rs, block, delta):
             j1 = min(n, j0 + block)
             s = _float32_scores(x32[i0:i1], x32[j0:j1], None if sq is None else (sq[i0:i1], sq[j0:j1]))
             _mask_tile(s, i0, j0, ex, rs)
-            r, c = (s >= thr[i0:i1][:, None]).nonzero(as_tuple=True)  # sorted by r
-            merge(i0, r, c + j0, s[r, c])
-            if j0 != i0:  # the same tile seen from the rows of block J: transposed view
-                c, r = (s >= thr[j0:j1][None, :]).T.nonzero(as_tuple=True)  # sorted by c
-                merge(j0, c, r + i0, s[r, c])
+            flat_s = s.view(-1)
+            width = s.shape[1]
+            # numpy's flatnonzero scans a bool tile ~4x faster than torch.nonzero here
+            flat = torch.from_numpy(np.flatnonzero((s >= thr[i0:i1][:, None]).numpy()))
+            merge(i0, flat // width, flat % width + j0, flat_s[flat])  # sorted by row
+            if j0 != i0:  # the same tile seen from the rows of block J (its columns)
+                flat = np.flatnonzero((s >= thr[j0:j1][None, :]).numpy())
+                flat = torch.from_numpy(flat[np.argsort(flat % width, kind="stable")])
+                merge(j0, flat % width, flat // width + i0, flat_s[flat])  # sorted by column
     return best_v.numpy().astype(np.float64), best_i.numpy()
 
 
