@@ -7,7 +7,8 @@ Runs the real trainer (`rsclviz.train.trainer.train`) in temporary run directori
 action-only and RS-CL runs `--repeats` times on the same data so that load from other processes
 hits both alike, and reports the median per-step wall time of each (the first step of every run,
 warm-up, is dropped). Then one run re-encodes every batch through the frozen backbone instead of
-reading the feature cache, and samples/s of both are printed. Without --backbone a backbone is
+reading the feature cache (decoded frames held in memory, so PNG decoding is not counted), and
+samples/s of both are printed, for whole training steps and for the token data path alone. Without --backbone a backbone is
 pre-trained first (small: the default 300 SimCLR steps; pass --backbone-steps to shorten).
 Numbers are printed, never asserted.
 """
@@ -71,9 +72,33 @@ def main(argv: list[str] | None = None) -> int:
               progress=False, use_cache=False)
         times["rs-cl, re-encoding"] = step_times(run)
 
+        # the data path alone: a batch of tokens from the cache vs through the backbone
+        import numpy as np
+
+        from rsclviz.datasets.reader import open_dataset
+        from rsclviz.model.backbone import load_backbone
+        from rsclviz.train.cache import FeatureCache
+        from rsclviz.train.data import TrainData
+
+        torch.set_num_threads(base.threads)
+        ds, bb = open_dataset(args.data), load_backbone(backbone)
+        root = Path(backbone) / "cache"
+        cached = TrainData.from_cache(ds, FeatureCache.open_or_build(ds, bb, root), base.horizon)
+        encoded = TrainData.from_backbone(ds, bb, base.horizon)
+        rng = np.random.default_rng(0)
+        fetch: dict[str, float] = {}
+        for name, td in (("cache", cached), ("re-encode", encoded)):
+            ts = []
+            for _ in range(10):
+                rows = rng.choice(len(td), args.batch_size, replace=False)
+                t0 = time.perf_counter()
+                td.batch(rows)
+                ts.append(time.perf_counter() - t0)
+            fetch[name] = statistics.median(ts)
+
     med = {k: statistics.median(v) for k, v in times.items()}
     b = args.batch_size
-    print(f"size {args.size}, batch {b}, {torch.get_num_threads()} torch threads, "
+    print(f"size {args.size}, batch {b}, {base.threads} torch thread(s), "
           f"{args.repeats} x {args.steps} steps per mode (median step time)")
     print(f"action-only      : {1 / med['action-only']:7.3f} steps/s  ({med['action-only'] * 1e3:.0f} ms/step)")
     print(f"RS-CL            : {1 / med['rs-cl']:7.3f} steps/s  ({med['rs-cl'] * 1e3:.0f} ms/step)")
@@ -81,7 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"RS-CL / action-only step time: {ratio:.3f}x (target <= 1.15x)")
     print(f"samples/s, feature cache     : {b / med['rs-cl']:8.1f}")
     print(f"samples/s, re-encoding frames: {b / med['rs-cl, re-encoding']:8.1f} "
-          f"({med['rs-cl, re-encoding'] / med['rs-cl']:.2f}x slower)")
+          f"({med['rs-cl, re-encoding'] / med['rs-cl']:.2f}x the step time)")
+    print(f"data path only (tokens of one batch): cache {b / fetch['cache']:9.0f} samples/s, "
+          f"re-encoding {b / fetch['re-encode']:7.0f} samples/s")
     return 0
 
 
