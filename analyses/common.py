@@ -38,12 +38,10 @@ def rows_by_name(report: dict) -> dict[str, dict]:
 
 
 def pct(entry: dict | None) -> str:
-    if not entry:
-        return "n/a"
-    if "value_std" in entry:
-        return f"{100 * entry['value']:.1f} ± {100 * entry['value_std']:.1f}"
-    lo, hi = entry["ci95"]
-    return f"{100 * entry['value']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+    """An accuracy entry as the report's table shows it."""
+    from rsclviz.report import format_accuracy
+
+    return format_accuracy(entry)
 
 
 def write_markdown(path: Path, title: str, header: list[str], rows: list[list[str]], notes: list[str]) -> None:

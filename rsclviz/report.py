@@ -153,7 +153,7 @@ def build_report(bundles: list[Bundle], protocol: Protocol = Protocol(),
     }
 
 
-def _fmt_acc(entry: dict | None) -> str:
+def format_accuracy(entry: dict | None) -> str:
     """'acc [lo, hi]' in %, or 'mean ± std' over seeds when the entry was aggregated."""
     if not entry:
         return "n/a"
@@ -190,8 +190,8 @@ def render_markdown(report: dict) -> str:
         null = c.get("null")
         null_s = f"{_fmt(null['mean'])} (p={null['p_value']:.3f}, {null['mode']})" if null else "n/a"
         lines.append(
-            f"| {r['name']} | {r['n_samples']} | {_fmt_acc(r['scene_accuracy'])} | "
-            f"{_fmt_acc(r['phase_accuracy'])} | {_fmt(c['value'], std=c.get('value_std'))} | "
+            f"| {r['name']} | {r['n_samples']} | {format_accuracy(r['scene_accuracy'])} | "
+            f"{format_accuracy(r['phase_accuracy'])} | {_fmt(c['value'], std=c.get('value_std'))} | "
             f"{_fmt(c['cross_episode']['value'], std=c['cross_episode'].get('value_std'))} | {null_s} |")
     lines += ["", "Chance levels: majority label of the same candidate pool / guessing at the label "
               "frequencies:", ""]
