@@ -63,6 +63,7 @@ def test_run_outputs_checkpoints_and_resume(setup):
     assert [json.loads(x)["step"] for x in lines] == [1, 2, 3, 4]
     rec = json.loads(lines[0])
     assert rec["lambda"] == 1.0 and rec["rscl"] > 0 and rec["loss"] == pytest.approx(rec["fm"] + rec["rscl"])
+    assert 0 < rec["rscl_floor"] < rec["rscl"] and rec["rscl_floor"] <= np.log(16) + 1e-6
     assert (run / "loss_curve.png").read_bytes()[:4] == b"\x89PNG"
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.json", "step-00000002",
                                                                        "step-00000004"]

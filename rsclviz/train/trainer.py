@@ -14,6 +14,10 @@ One step (global batch G, this rank's share b = G / world):
 4. L_RSCL over the global batch (see `rsclviz.train.distributed` for the gradient bookkeeping);
 5. AdamW (no weight decay on norms and biases), lr warmup 5% + cosine, lambda cosine 1 -> 0.
 
+metrics.jsonl records per logged step: loss (L_FM + lambda L_RSCL), fm, rscl, rscl_floor (the
+mean entropy of the soft targets, the lowest value L_RSCL can reach: rscl - rscl_floor is the KL
+still to learn), lambda, lr, time_s.
+
 Outputs in OUT: metrics.jsonl (every logged step), checkpoints (see `checkpoint`), loss_curve.png,
 summary.json, config.json + model.safetensors, and a copy of the backbone.
 """
@@ -224,6 +228,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
             lam = lambda_at(step, cfg.steps, cfg.lambda_init, cfg.lambda_schedule) if cfg.rscl else 0.0
             loss_bw = dist.world * l_fm_local
             l_rscl = torch.zeros(())
+            h_w = None
             if cfg.rscl:
                 zg, zag = gather_keep_grad(z, dist), gather_keep_grad(z_aug, dist)
                 bg = tdata.batch(rows_g) if dist.enabled else b
@@ -232,6 +237,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
                                  action_seq=vla.action_norm(bg["actions"]), gamma=cfg.dtw_gamma,
                                  batch=cfg.batch_size)
                 l_rscl = rscl_loss(zg, zag, w, cfg.tau)
+                h_w = float(-(w * torch.log(w.clamp_min(1e-30))).sum(1).mean())   # L_RSCL's floor
                 loss_bw = loss_bw + dist.world * lam * l_rscl
             lr = lr_at(step, cfg.steps, cfg.lr, cfg.warmup_ratio)
             for grp in opt.param_groups:
@@ -242,7 +248,8 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
             fm = float(all_reduce_sum(l_fm_local.detach(), dist))
             rs = float(l_rscl.detach())
             rec = {"step": step, "loss": fm + lam * rs, "fm": fm, "rscl": rs if cfg.rscl else None,
-                   "lambda": lam, "lr": lr, "time_s": round(time.perf_counter() - t0, 4)}
+                   "rscl_floor": h_w, "lambda": lam, "lr": lr,
+                   "time_s": round(time.perf_counter() - t0, 4)}
             if first is None:
                 first = rec
             if dist.is_main:
