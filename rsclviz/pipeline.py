@@ -44,6 +44,7 @@ class PipelineConfig:
     projections: tuple[str, ...] = ("tsne", "umap")
     n_perm: int = 200
     generator_seed: int = 0
+    eval_episodes: int = 0           # closed-loop episodes per task and model (0: no evaluation)
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -208,7 +209,31 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
 
     stages.run("extract-proprio", {"stride": stride, "data": gen_inputs}, [proprio], stage_proprio)
 
-    # 5. analysis
+    # 5. closed-loop evaluation (optional): both models on the identical initial states
+    evals: dict[str, dict] = {}
+    if cfg.eval_episodes > 0:
+        from rsclviz.evaluate import evaluate, summarize, write_eval
+
+        for (kind, seed), run in runs.items():
+            target = out / "eval" / f"{kind}-seed{seed}"
+            ev_inputs = {"weights": _file_digest(run / "model.safetensors"), "n": cfg.eval_episodes,
+                         "tasks": list(gen_args.tasks)}
+
+            def stage_eval(run=run, target=target, seed=seed):
+                per_task = [evaluate(run, t, episodes=cfg.eval_episodes, seed=seed, workers=workers,
+                                     progress=progress) for t in gen_args.tasks]
+                for t, r in zip(gen_args.tasks, per_task):
+                    write_eval(target / t, r)
+                allr = summarize([e for r in per_task for e in r["per_episode"]],
+                                 task=gen_args.tasks[0], run=str(run))
+                write_eval(target, allr)
+
+            stages.run(f"eval-{kind}-seed{seed}", ev_inputs, [target / "eval.json"], stage_eval)
+            res = json.loads((target / "eval.json").read_text())
+            evals.setdefault(kind, {})[seed] = {"success_rate": res["success_rate"], "ci95": res["ci95"],
+                                                "episodes": res["episodes"]}
+
+    # 6. analysis
     from rsclviz.bundle import Bundle
 
     protocol = Protocol(n_perm=cfg.n_perm, seed=cfg.seeds[0])
@@ -218,6 +243,14 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
         rep = build_report(bundles, protocol)
         per_seed[seed] = rep
     report = per_seed[cfg.seeds[0]] if len(cfg.seeds) == 1 else aggregate_seeds(per_seed)
+    titles = {"action_only": "action prediction only", "rscl": "RS-CL"}
+    for row in report["representations"]:
+        for kind, title in titles.items():
+            if row["name"] == title and kind in evals:
+                rates = [evals[kind][s]["success_rate"] for s in cfg.seeds]
+                first = evals[kind][cfg.seeds[0]]
+                row["success"] = {"value": float(np.mean(rates)), "ci95": first["ci95"],
+                                  "episodes": first["episodes"], "seeds": rates}
     report["pipeline"] = {"config": asdict(cfg), "dataset": {"path": os.fspath(data),
                           "episodes": ds.num_episodes, "frames": ds.num_frames, "stride": stride},
                           "runs": {f"{k}-seed{s}": os.fspath(p) for (k, s), p in runs.items()}}
@@ -229,7 +262,7 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
     first = [Bundle.load(p) for _, p in named[cfg.seeds[0]]] + [Bundle.load(proprio)]
     report_figures(first, per_seed[cfg.seeds[0]], out, methods=cfg.projections, seed=cfg.seeds[0])
 
-    # 6. Rerun recording (the viewer), when available
+    # 7. Rerun recording (the viewer), when available
     try:
         from rsclviz.viz import viewer  # noqa: F401
     except ImportError:

@@ -182,9 +182,12 @@ def render_markdown(report: dict) -> str:
         f"CKNNA k={p['k_cknna']} against each bundle's states; 95% bootstrap intervals over "
         f"episodes ({p['n_boot']} resamples), CKNNA null from {p['n_perm']} permutations.",
         "",
-        "| Representation | N | Scene acc. (%) | Task-progress acc. (%) | CKNNA | CKNNA cross-episode | CKNNA null (p) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| Representation | N | Scene acc. (%) | Task-progress acc. (%) | CKNNA | CKNNA cross-episode | CKNNA null (p) |"
+        + (" Success (%) |" if any("success" in r for r in report["representations"]) else ""),
+        "|---|---:|---:|---:|---:|---:|---:|"
+        + ("---:|" if any("success" in r for r in report["representations"]) else ""),
     ]
+    with_success = any("success" in r for r in report["representations"])
     for r in report["representations"]:
         c = r["cknna"]
         null = c.get("null")
@@ -192,7 +195,8 @@ def render_markdown(report: dict) -> str:
         lines.append(
             f"| {r['name']} | {r['n_samples']} | {format_accuracy(r['scene_accuracy'])} | "
             f"{format_accuracy(r['phase_accuracy'])} | {_fmt(c['value'], std=c.get('value_std'))} | "
-            f"{_fmt(c['cross_episode']['value'], std=c['cross_episode'].get('value_std'))} | {null_s} |")
+            f"{_fmt(c['cross_episode']['value'], std=c['cross_episode'].get('value_std'))} | {null_s} |"
+            + ((f" {format_accuracy(r['success'])} |" if "success" in r else " n/a |") if with_success else ""))
     lines += ["", "Chance levels: majority label of the same candidate pool / guessing at the label "
               "frequencies:", ""]
     for r in report["representations"]:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 TINY = ["--size", "tiny", "--episodes", "8", "--tasks", "reach,open_door", "--image-size", "32",
-        "--steps", "6", "--pretrain-steps", "3", "--projections", "pca"]
+        "--steps", "6", "--pretrain-steps", "3", "--projections", "pca", "--evaluate", "1"]
 
 
 def run_cli(out: Path, env: dict, timeout: int = 300) -> subprocess.CompletedProcess:
@@ -37,8 +37,11 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     names = [r["name"] for r in rep["representations"]]
     assert names == ["pre-trained backbone", "action prediction only", "RS-CL",
                      "ground-truth proprioceptive state"]
-    for f in ("report.md", "measures.png", "pca_progress.png", "viewer.rrd"):
+    for f in ("report.md", "measures.png", "pca_progress.png", "viewer.rrd",
+              "eval/rscl-seed0/eval.json", "eval/action_only-seed0/reach/eval.json"):
         assert (ref / f).exists(), f
+    assert rep["representations"][2]["success"]["episodes"] == 2  # 1 episode x 2 tasks
+    assert "Success (%)" in (ref / "report.md").read_text()
     # a second run skips every stage and gives the same report
     again = run_cli(ref, env)
     assert again.returncode == 0 and "[run]" not in again.stderr

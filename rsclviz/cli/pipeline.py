@@ -24,7 +24,8 @@ def pipeline(
     tasks: Annotated[Optional[str], typer.Option(help="override the preset's tasks")] = None,
     image_size: Annotated[int, typer.Option(help="camera resolution")] = 96,
     projections: Annotated[str, typer.Option(help="trajectory figures: tsne,umap,pca or none")] = "tsne,umap",
-    workers: Annotated[int, typer.Option(help="generator worker processes")] = 2,
+    workers: Annotated[int, typer.Option(help="generator and evaluation worker processes")] = 2,
+    evaluate: Annotated[int, typer.Option(help="closed-loop episodes per task and model (0: skip)")] = 0,
 ) -> None:
     """Reproduce the representation analysis end to end (resumable: rerun to continue)."""
     from rsclviz.pipeline import PipelineConfig, run_pipeline
@@ -37,7 +38,8 @@ def pipeline(
     methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
     cfg = PipelineConfig(preset=preset, seeds=seed_list, size=size, steps=steps,
                          pretrain_steps=pretrain_steps, stride=stride, episodes=episodes,
-                         tasks=tasks, image_size=image_size, projections=methods)
+                         tasks=tasks, image_size=image_size, projections=methods,
+                         eval_episodes=evaluate)
     report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True))
     typer.echo(render_markdown(report))
     typer.echo(f"wrote {out / 'report.md'}")
