@@ -3,8 +3,10 @@
 For each group (episodes performing the same task):
 1. states are min-max normalised per dimension over the whole bundle (constant dims -> 0);
 2. the reference is the group's medoid episode: the one with the smallest summed DTW distance
-   (tslearn, squared-Euclidean local cost) to the group's other episodes (ties: lower episode id);
-3. every episode is aligned to the reference with DTW (`tslearn.metrics.dtw_path`); timestep t
+   (squared-Euclidean local cost, as tslearn's `cdist_dtw`) to the group's other episodes (ties:
+   lower episode id);
+3. every episode is aligned to the reference with DTW (as tslearn's `dtw_path`; computed by
+   `rsclviz.metrics.dtw`, tested against tslearn, without its per-process JIT); timestep t
    gets progress(t) = mean of the reference indices aligned to it, divided by (T_ref - 1)
    (so progress is in [0, 1]; 0 when T_ref = 1);
 4. phase(t) = min(floor(progress(t) * n_phases), n_phases - 1): the reference's time axis cut
@@ -47,18 +49,16 @@ def _episode_rows(episode: np.ndarray) -> dict:
 
 def medoid(series: list[np.ndarray]) -> int:
     """Index of the series with the smallest summed DTW distance to the others (first on ties)."""
-    from tslearn.metrics import cdist_dtw
-    from tslearn.utils import to_time_series_dataset
+    from rsclviz.metrics.dtw import cdist_dtw
 
     if len(series) == 1:
         return 0
-    dist = cdist_dtw(to_time_series_dataset(series))
-    return int(np.argmin(dist.sum(axis=1)))
+    return int(np.argmin(cdist_dtw(series).sum(axis=1)))
 
 
 def align_progress(series: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Progress [T] in [0, 1] of each timestep of `series` [T, s] along `reference` [T_ref, s]."""
-    from tslearn.metrics import dtw_path
+    from rsclviz.metrics.dtw import dtw_path
 
     t_ref = len(reference)
     if t_ref == 1:
