@@ -176,13 +176,20 @@ def report_figures(bundles: list, report: dict, out_dir: str | os.PathLike,
     label = {"tsne": "t-SNE", "umap": "UMAP", "pca": "PCA"}
     first = bundles[0]
     task_rows(first, task)  # validate the choice before any projection work
+    # task progress per bundle, computed once (bundles of one dataset share their states)
+    progress_of: dict[bytes, np.ndarray] = {}
+    progress = []
+    for b in bundles:
+        key = b.states.tobytes() + b.episode.tobytes() + b.groups.tobytes()
+        if key not in progress_of:
+            progress_of[key] = phase_labels(b.states, b.episode, b.groups, n_phases).progress
+        progress.append(progress_of[key])
     for method in methods:
         panels = []
-        for b, r in zip(bundles, report["representations"]):
+        for b, r, prog in zip(bundles, report["representations"], progress):
             sel = task_rows(b, task)
-            progress = phase_labels(b.states, b.episode, b.groups, n_phases).progress
             xy = project(b.embeddings[sel], method=method, dim=2, seed=seed)
-            panels.append(Panel(r["name"], xy, progress[sel], b.episode[sel],
+            panels.append(Panel(r["name"], xy, prog[sel], b.episode[sel],
                                 None if b.scene is None else b.scene[sel]))
         paths += trajectory_figure(panels, out / f"{method}_progress", "progress", label[method])
         if first.scene is not None:
