@@ -52,13 +52,28 @@ def _null_mode(episode: np.ndarray) -> str:
     return "episode" if np.any(reps >= 2) else "sample"
 
 
-def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol) -> dict:
+def _memo(cache: dict | None, key: tuple, fn: Callable[[], Any]) -> Any:
+    """fn() once per key when a cache dict is given (bundles of one dataset share their states)."""
+    if cache is None:
+        return fn()
+    if key not in cache:
+        cache[key] = fn()
+    return cache[key]
+
+
+def _states_key(states: np.ndarray, episode: np.ndarray, *extra: Any) -> tuple:
+    return (states.tobytes(), episode.tobytes(), *extra)
+
+
+def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol,
+                 cache: dict | None = None) -> dict:
     k = p.k_cknna
     out: dict[str, Any] = {"k": k}
     mode = _null_mode(episode)
     for label, excl in (("all", None), ("cross_episode", episode)):
         ga = knn_graph(a, k, "cosine", exclude=excl)
-        gb = knn_graph(b, k, "cosine", exclude=excl)
+        gb = _memo(cache, _states_key(b, episode, "graph", k, label),
+                   lambda excl=excl: knn_graph(b, k, "cosine", exclude=excl))
         res = cknna_from_graphs(ga, gb, excluded=excl is not None)
         entry = {"value": res.value, "ties_embeddings": res.ties_a, "ties_states": res.ties_b}
         if excl is None or mode == "episode":
@@ -84,17 +99,21 @@ def check_measurable(bundle: Bundle, protocol: Protocol) -> None:
 
 
 def measure_bundle(bundle: Bundle, protocol: Protocol = Protocol(),
-                   status: Callable[[str], None] | None = None) -> dict:
-    """All measures for one bundle (see module doc); raises RsclvizError on unusable input."""
+                   status: Callable[[str], None] | None = None, cache: dict | None = None) -> dict:
+    """All measures for one bundle (see module doc); raises RsclvizError on unusable input.
+
+    cache: an optional dict shared across calls, so bundles with the same states (all rows of
+    one dataset) reuse the states' neighbour graphs and phase labels."""
     say = status or (lambda _msg: None)
     p = protocol
     check_measurable(bundle, p)
     try:
         say("CKNNA")
-        ck = _cknna_block(bundle.embeddings, bundle.states, bundle.episode, p)
+        ck = _cknna_block(bundle.embeddings, bundle.states, bundle.episode, p, cache)
         say("task phases (DTW)")
         groups = bundle.groups
-        phases = phase_labels(bundle.states, bundle.episode, groups, p.n_phases)
+        phases = _memo(cache, _states_key(bundle.states, bundle.episode, groups.tobytes(), p.n_phases),
+                       lambda: phase_labels(bundle.states, bundle.episode, groups, p.n_phases))
         say("phase KNN")
         pa = knn_accuracy(bundle.embeddings, phases.labels, bundle.episode, k=p.k_knn,
                           metric=p.knn_metric, within=groups, n_boot=p.n_boot, seed=p.seed)
@@ -128,8 +147,10 @@ def build_report(bundles: list[Bundle], protocol: Protocol = Protocol(),
     """Report dict for several bundles (names made unique in input order)."""
     names: dict[str, int] = {}
     rows = []
+    cache: dict = {}
     for b in bundles:
-        row = measure_bundle(b, protocol, status=(lambda m, n=b.name: status(f"{n}: {m}")) if status else None)
+        row = measure_bundle(b, protocol, status=(lambda m, n=b.name: status(f"{n}: {m}")) if status else None,
+                             cache=cache)
         base = row["name"]
         names[base] = names.get(base, 0) + 1
         if names[base] > 1:
