@@ -88,12 +88,13 @@ def rollout(policy: Policy, ep: EvalEpisode, image_size: int = 96, time_limit: i
     limit = time_limit or TIME_LIMIT[ep.task]
     obs = env.reset()
     success, t, final = False, 0, {}
-    states, actions, frames = [obs["state"]], [], []
+    states, actions, frames, replan = [obs["state"]], [], [], []
     try:
         while t < limit and not success:
             images = env.render()
             if record:
                 frames.append(images)
+                replan.append(t)
             chunk = np.asarray(policy(images, obs, env.instruction), dtype=np.float64)
             if chunk.ndim != 2 or chunk.shape[1] != 7 or len(chunk) == 0:
                 raise RsclvizError(f"policy returned actions of shape {chunk.shape}, expected [K, 7]")
@@ -111,7 +112,8 @@ def rollout(policy: Policy, ep: EvalEpisode, image_size: int = 96, time_limit: i
         env.close()
     out = {**asdict(ep), "success": success, "length": t, "final": final}
     if record:
-        out["trajectory"] = {"states": np.array(states), "actions": np.array(actions), "frames": frames}
+        out["trajectory"] = {"states": np.array(states), "actions": np.array(actions).reshape(-1, 7),
+                             "frames": frames, "replan_steps": replan}
     return out
 
 
@@ -148,23 +150,26 @@ def zero_policy(images, obs, instruction) -> np.ndarray:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(run: str, execute: int, seed: int) -> None:
+def _init_worker(run: str, execute: int, seed: int, record: bool = False) -> None:
     import torch
 
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
     _WORKER["policy"] = zero_policy if run == "zero" else checkpoint_policy(run, execute, seed)
+    _WORKER["record"] = record
 
 
 def _work(args: tuple[EvalEpisode, int]) -> dict[str, Any]:
     ep, image_size = args
-    return rollout(_WORKER["policy"], ep, image_size=image_size)
+    return rollout(_WORKER["policy"], ep, image_size=image_size, record=_WORKER.get("record", False))
 
 
 def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tuple[int, ...] = (0, 1, 2, 3),
              held_out: bool = False, seed: int = 0, workers: int = 2, image_size: int | None = None,
-             execute: int = 16, progress: bool = True) -> dict[str, Any]:
-    """Score a checkpoint (or `run="zero"`, the zero-action policy) on `episodes` episodes."""
+             execute: int = 16, progress: bool = True, record_rrd: str | os.PathLike | None = None
+             ) -> dict[str, Any]:
+    """Score a checkpoint (or `run="zero"`, the zero-action policy) on `episodes` episodes;
+    with `record_rrd`, also write a Rerun recording of the rollouts (see `save_rollouts_rrd`)."""
     from rsclviz.progress import track
 
     if run != "zero":
@@ -178,14 +183,19 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         raise RsclvizError(f"--execute must be in 1..16, got {execute}")
     specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
     jobs = [(ep, size) for ep in specs]
+    record = record_rrd is not None
     if workers <= 1:
-        _init_worker(str(run), execute, seed)
+        _init_worker(str(run), execute, seed, record)
         results = [_work(j) for j in track(jobs, f"evaluate {task}", enabled=progress)]
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(run), execute, seed)) as pool:
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(run), execute, seed, record)) as pool:
             results = list(track(pool.imap(_work, jobs), f"evaluate {task}", total=len(jobs),
                                  enabled=progress))
+    if record:
+        save_rollouts_rrd(results, record_rrd)
+        for r in results:
+            r.pop("trajectory", None)
     return summarize(results, run=str(run), task=task, held_out=held_out, seed=seed, execute=execute,
                      image_size=size)
 
@@ -226,4 +236,56 @@ def write_eval(out: str | os.PathLike, result: dict[str, Any]) -> Path:
 
     path = Path(out) / "eval.json"
     write_json(path, result)
+    return path
+
+
+def save_rollouts_rrd(results: list[dict[str, Any]], path: str | os.PathLike) -> Path:
+    """Rerun recording of recorded rollouts (`rollout(..., record=True)` results), atomically.
+
+    Per episode i, on the timeline `step` (control steps): `/rollouts/ep_i/camera/<cam>` (JPEG
+    frames at every re-plan), `/rollouts/ep_i/state/<dim>` and `/rollouts/ep_i/action/<dim>`
+    (Scalars), `/rollouts/ep_i/info` (task, scene, success) — all bulk-logged with send_columns.
+    """
+    import rerun as rr
+
+    from rsclviz.io import atomic_path
+    from rsclviz.sim.rollout import FEATURE_NAMES
+    from rsclviz.viz.viewer import _jpeg  # the viewer's JPEG encoder (Pillow)
+
+    path = Path(path)
+    if path.suffix != ".rrd":
+        raise RsclvizError(f"{path}: the recording file must end in .rrd")
+    state_names = FEATURE_NAMES["observation.state"]
+    action_names = FEATURE_NAMES["action"]
+    with atomic_path(path, suffix=".rrd") as tmp:
+        rec = rr.RecordingStream("rsclviz-evaluate")
+        rec.save(tmp)
+        try:
+            for r in results:
+                traj = r.get("trajectory")
+                if traj is None:
+                    raise RsclvizError("save_rollouts_rrd needs results recorded with record=True")
+                base = f"/rollouts/ep_{r['index']:03d}"
+                steps = np.arange(len(traj["states"]))
+                for j, name in enumerate(state_names):
+                    rec.send_columns(f"{base}/state/{name}", indexes=[rr.TimeColumn("step", sequence=steps)],
+                                     columns=rr.Scalars.columns(scalars=traj["states"][:, j].astype(np.float64)))
+                if len(traj["actions"]):
+                    a_steps = np.arange(1, len(traj["actions"]) + 1)
+                    for j, name in enumerate(action_names):
+                        rec.send_columns(f"{base}/action/{name}", indexes=[rr.TimeColumn("step", sequence=a_steps)],
+                                         columns=rr.Scalars.columns(scalars=traj["actions"][:, j].astype(np.float64)))
+                replan = np.asarray(traj["replan_steps"])
+                for cam in (traj["frames"][0] if traj["frames"] else {}):
+                    rec.log(f"{base}/camera/{cam}", rr.EncodedImage.from_fields(media_type="image/jpeg"),
+                            static=True)
+                    blobs = _jpeg(np.stack([f[cam] for f in traj["frames"]]), 80)
+                    rec.send_columns(f"{base}/camera/{cam}", indexes=[rr.TimeColumn("step", sequence=replan)],
+                                     columns=rr.EncodedImage.columns(blob=blobs))
+                rec.log(f"{base}/info", rr.TextDocument(
+                    f"task {r['task']}, family {r['family']}, variant {r['variant']}, seed {r['seed']}: "
+                    f"{'success' if r['success'] else 'failure'} after {r['length']} steps"), static=True)
+            rec.flush()
+        finally:
+            rec.disconnect()
     return path

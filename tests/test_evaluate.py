@@ -9,7 +9,7 @@ import pytest
 
 from rsclviz.cli import main
 from rsclviz.evaluate import eval_episodes, rollout, summarize, wilson, zero_policy
-from rsclviz.sim.rollout import simulate
+from rsclviz.sim.rollout import FEATURE_NAMES, simulate
 
 
 def replay_policy(actions: np.ndarray):
@@ -63,3 +63,23 @@ def test_cli_zero_policy_writes_eval_json(tmp_path, capsys):
     assert res["successes"] == 0 and len(res["per_episode"]) == 2
     assert main(["evaluate", "zero", "--task", "fly"]) == 2
     assert "--task" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("error::DeprecationWarning")
+def test_record_rrd_holds_cameras_states_and_actions(tmp_path):
+    import rerun.chunk as rc
+
+    from rsclviz.evaluate import evaluate
+
+    res = evaluate("zero", "reach", episodes=2, workers=1, progress=False,
+                   record_rrd=tmp_path / "rollouts.rrd", image_size=32)
+    assert res["episodes"] == 2 and "trajectory" not in res["per_episode"][0]
+    rows: dict = {}
+    for ch in rc.RrdReader(tmp_path / "rollouts.rrd").stream().to_chunks():
+        rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.to_record_batch().num_rows
+    length = res["per_episode"][0]["length"]
+    assert rows["/rollouts/ep_000/state/eef_x"] == length + 1  # the initial state, then each step
+    assert rows[f"/rollouts/ep_000/action/{FEATURE_NAMES['action'][0]}"] == length
+    cams = [p for p in rows if p.startswith("/rollouts/ep_001/camera/")]
+    assert len(cams) == 3 and all(rows[c] >= length // 16 for c in cams)  # a frame per re-plan
+    assert "/rollouts/ep_001/info" in rows

@@ -22,6 +22,7 @@ def evaluate(
     workers: Annotated[int, typer.Option(help="rollout worker processes")] = 2,
     execute: Annotated[int, typer.Option(help="actions executed per predicted chunk of 16")] = 16,
     out: Annotated[Optional[Path], typer.Option(help="output directory for eval.json")] = None,
+    record_rrd: Annotated[bool, typer.Option(help="also write OUT/rollouts.rrd (cameras, states, actions)")] = False,
 ) -> None:
     """Roll the policy out from the expert's randomized initial states and score it."""
     from rsclviz.evaluate import evaluate as run_eval
@@ -39,8 +40,11 @@ def evaluate(
                                f"or {', '.join(FAMILIES)})") from None
         if any(not 0 <= f < len(FAMILIES) for f in fams):
             raise RsclvizError(f"--families: ids must be in 0..{len(FAMILIES) - 1}")
+    if record_rrd and out is None:
+        raise RsclvizError("--record-rrd needs --out (the recording is written to OUT/rollouts.rrd)")
     res = run_eval(checkpoint, task, episodes=episodes, families=fams, held_out=held_out_scenes,
-                   seed=seed, workers=workers, execute=execute)
+                   seed=seed, workers=workers, execute=execute,
+                   record_rrd=None if not record_rrd else Path(out) / "rollouts.rrd")
     lo, hi = res["ci95"]
     typer.echo(f"{task}: {res['successes']}/{res['episodes']} = {100 * res['success_rate']:.1f}% "
                f"(95% Wilson [{100 * lo:.1f}, {100 * hi:.1f}]), mean length {res['mean_length']:.0f} steps")
