@@ -188,10 +188,19 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         _init_worker(str(run), execute, seed, record)
         results = [_work(j) for j in track(jobs, f"evaluate {task}", enabled=progress)]
     else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(run), execute, seed, record)) as pool:
-            results = list(track(pool.imap(_work, jobs), f"evaluate {task}", total=len(jobs),
-                                 enabled=progress))
+        # an executor (not mp.Pool): a worker that dies raises BrokenProcessPool instead of
+        # being respawned forever (e.g. when the calling script cannot be re-imported by spawn)
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                     initargs=(str(run), execute, seed, record)) as pool:
+                results = list(track(pool.map(_work, jobs), f"evaluate {task}", total=len(jobs),
+                                     enabled=progress))
+        except BrokenProcessPool:
+            raise RsclvizError("an evaluation worker process died (out of memory, or a script without "
+                               "an `if __name__ == '__main__':` guard); try --workers 1") from None
     if record:
         save_rollouts_rrd(results, record_rrd)
         for r in results:

@@ -83,3 +83,16 @@ def test_record_rrd_holds_cameras_states_and_actions(tmp_path):
     cams = [p for p in rows if p.startswith("/rollouts/ep_001/camera/")]
     assert len(cams) == 3 and all(rows[c] >= length // 16 for c in cams)  # a frame per re-plan
     assert "/rollouts/ep_001/info" in rows
+
+
+def test_dead_workers_raise_instead_of_hanging():
+    # regression: with mp.Pool, workers that cannot start (spawn re-imports a __main__ read from
+    # stdin) were respawned forever and evaluate() hung
+    import subprocess
+    import sys
+
+    code = ("from rsclviz.evaluate import evaluate\n"
+            "try:\n    evaluate('zero', 'reach', episodes=2, workers=2, progress=False)\n"
+            "except Exception as e:\n    print(type(e).__name__, e)\n")
+    r = subprocess.run([sys.executable, "-"], input=code, capture_output=True, text=True, timeout=120)
+    assert "RsclvizError an evaluation worker process died" in r.stdout
