@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import atomic_path
+from rsclviz.io import atomic_path, load_array_file
 
 REQUIRED = ("embeddings", "states", "episode", "frame")
 OPTIONAL = ("scene", "task", "group", "meta")
@@ -179,14 +179,7 @@ class Bundle:
         """Load and validate a bundle; any problem raises RsclvizError naming the key."""
         path = Path(path)
         src = str(path)
-        if not path.exists():
-            raise RsclvizError(f"{src}: no such file")
-        try:
-            z = np.load(path, allow_pickle=False)
-        except ValueError as e:
-            raise RsclvizError(f"{src}: cannot read without unpickling ({e}); bundles hold plain arrays only") from None
-        except (OSError, EOFError) as e:
-            raise RsclvizError(f"{src}: not a readable .npz file ({e})") from None
+        z = load_array_file(path, ".npz")
         if not hasattr(z, "files"):
             raise RsclvizError(f"{src}: not an .npz archive (a single .npy array?)")
         with z:

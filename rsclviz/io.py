@@ -43,6 +43,27 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
         raise
 
 
+def load_array_file(path: str | os.PathLike, kind: str, hint: str = ""):
+    """np.load without pickles; a missing, pickled or unreadable file raises RsclvizError.
+
+    Returns the ndarray (.npy) or NpzFile (.npz); the caller checks which one it expected.
+    `kind` names the format in messages (".npy", ".npz"), `hint` is appended (e.g. " (--states)").
+    """
+    import numpy as np
+
+    from rsclviz.errors import RsclvizError
+
+    path = Path(path)
+    if not path.exists():
+        raise RsclvizError(f"{path}: no such file{hint}")
+    try:
+        return np.load(path, allow_pickle=False)
+    except ValueError as e:
+        raise RsclvizError(f"{path}: cannot read without unpickling ({e}); plain arrays only{hint}") from None
+    except (OSError, EOFError) as e:
+        raise RsclvizError(f"{path}: not a readable {kind} file ({e}){hint}") from None
+
+
 def write_text(path: str | os.PathLike, text: str) -> None:
     """Atomically write a text file."""
     with atomic_path(path) as tmp:

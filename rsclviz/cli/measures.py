@@ -12,17 +12,11 @@ import typer
 from rsclviz.bundle import Bundle
 from rsclviz.cli.app import app, bundle_app
 from rsclviz.errors import RsclvizError
+from rsclviz.io import load_array_file
 
 
 def _load_npy(path: Path, what: str) -> np.ndarray:
-    if not path.exists():
-        raise RsclvizError(f"{path}: no such file (--{what})")
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except ValueError as e:
-        raise RsclvizError(f"{path}: cannot read without unpickling ({e})") from None
-    except OSError as e:
-        raise RsclvizError(f"{path}: not a readable .npy file ({e})") from None
+    arr = load_array_file(path, ".npy", hint=f" (--{what})")
     if not isinstance(arr, np.ndarray):
         raise RsclvizError(f"{path}: expected a single .npy array for --{what}, got an .npz archive")
     return arr

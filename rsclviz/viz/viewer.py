@@ -548,6 +548,17 @@ def _stream() -> Any:
     return rr.RecordingStream(APP_ID, send_properties=True)
 
 
+def _send_all(rec: Any, data: ViewData) -> None:
+    """Blueprint (made active at once, even where a viewer remembers another layout for this
+    app id) and all data into `rec`, then flush and disconnect."""
+    try:
+        rec.send_blueprint(blueprint(data), make_active=True, make_default=True)
+        log_view(rec, data)
+        rec.flush()
+    finally:
+        rec.disconnect()
+
+
 def save_recording(data: ViewData, path: str | os.PathLike) -> Path:
     """Write the recording (with its blueprint) to `path` (.rrd), atomically."""
     path = Path(path)
@@ -558,13 +569,7 @@ def save_recording(data: ViewData, path: str | os.PathLike) -> Path:
     with atomic_path(path, suffix=".rrd") as tmp:
         rec = _stream()
         rec.save(tmp)
-        try:
-            # active at once, even where a viewer remembers another layout for this app id
-            rec.send_blueprint(blueprint(data), make_active=True, make_default=True)
-            log_view(rec, data)
-            rec.flush()
-        finally:
-            rec.disconnect()
+        _send_all(rec, data)
     return path
 
 
@@ -619,9 +624,4 @@ def spawn_recording(data: ViewData, port: int = 9876) -> None:
         rec.spawn(port=port)
     except Exception as e:
         raise RsclvizError(f"--spawn: cannot start the Rerun viewer ({e})") from None
-    try:
-        rec.send_blueprint(blueprint(data), make_active=True, make_default=True)
-        log_view(rec, data)
-        rec.flush()
-    finally:
-        rec.disconnect()
+    _send_all(rec, data)
