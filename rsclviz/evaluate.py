@@ -13,6 +13,11 @@ the state, predicts a chunk of H = 16 actions with 4 Euler flow-matching steps, 
 `execute` actions (default all 16) are executed before it re-plans. An episode ends at the
 first step where the task's success criterion holds, or at the task's time limit.
 
+With `states_from` (a dataset made by `rsclviz generate`), the episodes are instead the
+initial states and scenes of that dataset's episodes of the task: a policy evaluated on its own
+training data's initial states shows whether it can reproduce its demonstrations (the closed loop
+works end to end), apart from whether it generalizes to new initial states.
+
 Reported (eval.json): success rate with a 95% Wilson interval, per scene family, and per
 episode: seed, family, variant, success, length.
 """
@@ -70,6 +75,34 @@ def eval_episodes(task: str, episodes: int, families: tuple[int, ...], seed: int
         s = int(np.random.SeedSequence([int(seed), i, EVAL_STREAM]).generate_state(1)[0])
         variant = HELD_OUT_BASE + int(seed) * 10 ** 6 + i if held_out else episode_variant(0, i)
         out.append(EvalEpisode(i, task, int(families[i % len(families)]), int(variant), s))
+    return out
+
+
+def dataset_episodes(data: str | os.PathLike, task: str, episodes: int, families: tuple[int, ...],
+                     held_out: bool = False, seed: int = 0) -> list[EvalEpisode]:
+    """The initial states (seed, scene family, variant) of the first `episodes` episodes of `task`
+    in a generated dataset whose family is in `families` (all of them when there are fewer);
+    `held_out` swaps each scene variant for one the generator never uses (same physics)."""
+    from rsclviz.datasets.reader import open_dataset
+
+    if episodes < 1:
+        raise RsclvizError(f"--episodes must be >= 1, got {episodes}")
+    ds = open_dataset(data)
+    out: list[EvalEpisode] = []
+    for i in ds.episode_indices:
+        m = ds.episode_meta(i)
+        if any(k not in m for k in ("task_name", "seed", "family", "variant")):
+            raise RsclvizError(f"{ds.root}: episode {i} has no generator metadata (task_name, seed, family, "
+                               "variant); --states-from needs a dataset made by `rsclviz generate`")
+        if m["task_name"] != task or int(m["family"]) not in families:
+            continue
+        k = len(out)
+        variant = HELD_OUT_BASE + int(seed) * 10 ** 6 + k if held_out else int(m["variant"])
+        out.append(EvalEpisode(k, task, int(m["family"]), variant, int(m["seed"])))
+        if len(out) == episodes:
+            break
+    if not out:
+        raise RsclvizError(f"{ds.root}: no {task} episodes in scene families {list(families)}")
     return out
 
 
@@ -166,10 +199,11 @@ def _work(args: tuple[EvalEpisode, int]) -> dict[str, Any]:
 
 def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tuple[int, ...] = (0, 1, 2, 3),
              held_out: bool = False, seed: int = 0, workers: int = 2, image_size: int | None = None,
-             execute: int = 16, progress: bool = True, record_rrd: str | os.PathLike | None = None
-             ) -> dict[str, Any]:
-    """Score a checkpoint (or `run="zero"`, the zero-action policy) on `episodes` episodes;
-    with `record_rrd`, also write a Rerun recording of the rollouts (see `save_rollouts_rrd`)."""
+             execute: int = 16, progress: bool = True, record_rrd: str | os.PathLike | None = None,
+             states_from: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Score a checkpoint (or `run="zero"`, the zero-action policy) on `episodes` episodes (of
+    the evaluation seed stream, or of the dataset `states_from`: see the module doc); with
+    `record_rrd`, also write a Rerun recording of the rollouts (see `save_rollouts_rrd`)."""
     from rsclviz.progress import track
 
     if run != "zero":
@@ -181,7 +215,11 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         size = image_size or 96
     if not 1 <= execute <= 16:
         raise RsclvizError(f"--execute must be in 1..16, got {execute}")
-    specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
+    if states_from is None:
+        specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
+    else:
+        eval_episodes(task, 1, tuple(families))  # the same task check
+        specs = dataset_episodes(states_from, task, episodes, tuple(families), held_out, seed)
     jobs = [(ep, size) for ep in specs]
     record = record_rrd is not None
     if workers <= 1:
@@ -206,7 +244,7 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         for r in results:
             r.pop("trajectory", None)
     return summarize(results, run=str(run), task=task, held_out=held_out, seed=seed, execute=execute,
-                     image_size=size)
+                     image_size=size, states_from=None if states_from is None else os.fspath(states_from))
 
 
 def _trained_image_size(info: dict) -> int:

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from rsclviz.cli import main
-from rsclviz.evaluate import eval_episodes, rollout, summarize, wilson, zero_policy
+from rsclviz.evaluate import eval_episodes, evaluate, rollout, summarize, wilson, zero_policy
 from rsclviz.sim.rollout import FEATURE_NAMES, simulate
+from test_train_fixtures import make_dataset, one_thread  # noqa: F401
 
 
 def replay_policy(actions: np.ndarray):
@@ -96,3 +97,62 @@ def test_dead_workers_raise_instead_of_hanging():
             "except Exception as e:\n    print(type(e).__name__, e)\n")
     r = subprocess.run([sys.executable, "-"], input=code, capture_output=True, text=True, timeout=120)
     assert "RsclvizError an evaluation worker process died" in r.stdout
+
+
+def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_policy(tmp_path):
+    """End to end: generate 8 reach demonstrations, train the tiny model on them, and roll it out
+    from the same 8 initial states (--states-from). The tiny 32x32 backbone cannot localize new
+    targets (held-out states fail, see the README), so this measures whether training, the
+    checkpoint, action chunking and the rollout work together: a broken link (action units,
+    normalisation, chunk timing, camera order) drops the success rate to the zero policy's 0/8.
+    Measured: 6/8, 5/8, 6/8 for training seeds 0, 1, 2; the bar is significance (Fisher p < 0.05)."""
+    from scipy.stats import fisher_exact
+
+    from rsclviz.model.backbone import pretrain_backbone
+    from rsclviz.model.config import TrainConfig
+    from rsclviz.sim.generate import generate
+    from rsclviz.sim.plan import make_args
+    from rsclviz.train.trainer import train
+
+    data, bb, run = tmp_path / "data", tmp_path / "bb", tmp_path / "run"
+    generate(data, make_args(preset=None, episodes=8, tasks="reach", families="0", image_size=32,
+                             seed=0, replay_from=None), workers=1, progress=False)
+    pretrain_backbone(data, bb, size="tiny", steps=50, progress=False)
+    train(data, bb, run, TrainConfig.for_size("tiny", steps=3000, lr=3e-3, batch_size=32, rscl=False,
+                                              ckpt_every=3000), progress=False)
+    assert main(["evaluate", str(run), "--task", "reach", "--episodes", "8", "--states-from", str(data),
+                 "--workers", "1", "--out", str(tmp_path / "ev")]) == 0
+    trained = json.loads((tmp_path / "ev" / "eval.json").read_text())
+    assert trained["protocol"]["states_from"] == str(data)
+    zero = evaluate("zero", "reach", episodes=8, workers=1, progress=False, states_from=data, image_size=32)
+    assert [e["seed"] for e in zero["per_episode"]] == [e["seed"] for e in trained["per_episode"]]
+    assert zero["successes"] == 0
+    k = trained["successes"]
+    p = fisher_exact([[k, 8 - k], [0, 8]], alternative="greater")[1]
+    assert k >= 4 and p < 0.05, (k, [e["final"] for e in trained["per_episode"]])
+
+
+def test_states_from_reads_a_generated_dataset_and_rejects_others(tmp_path, capsys):
+    from rsclviz.evaluate import HELD_OUT_BASE, dataset_episodes
+    from rsclviz.sim.generate import generate
+    from rsclviz.sim.plan import make_args
+
+    from rsclviz.datasets.reader import open_dataset
+
+    data = tmp_path / "data"
+    generate(data, make_args(preset=None, episodes=3, tasks="reach,open_door,pick_place", families=None,
+                             image_size=16, seed=0, replay_from=None), workers=1, progress=False)
+    metas = [open_dataset(data).episode_meta(i) for i in range(3)]
+    reach = [m for m in metas if m["task_name"] == "reach"]
+    eps = dataset_episodes(data, "reach", 5, (0, 1, 2, 3))
+    assert [(e.seed, e.family, e.variant) for e in eps] == [(m["seed"], m["family"], m["variant"]) for m in reach]
+    held = dataset_episodes(data, "reach", 5, (0, 1, 2, 3), held_out=True)
+    assert [e.seed for e in held] == [e.seed for e in eps] and all(e.variant >= HELD_OUT_BASE for e in held)
+    fam = reach[0]["family"]
+    others = tuple(f for f in range(4) if f != fam)
+    assert main(["evaluate", "zero", "--task", "reach", "--states-from", str(data), "--workers", "1",
+                 "--families", ",".join(map(str, others))]) == 2
+    assert "no reach episodes in scene families" in capsys.readouterr().err
+    foreign = make_dataset(tmp_path / "foreign")  # a LeRobot dataset not made by the generator
+    assert main(["evaluate", "zero", "--task", "reach", "--states-from", str(foreign), "--workers", "1"]) == 2
+    assert "needs a dataset made by `rsclviz generate`" in capsys.readouterr().err
