@@ -11,7 +11,10 @@ generator never uses (new textures, lighting, distractors).
 Policy. GR00T-N1.5-style action chunking: at each re-plan the policy sees the camera views and
 the state, predicts a chunk of H = 16 actions with 4 Euler flow-matching steps, and the first
 `execute` actions (default all 16) are executed before it re-plans. An episode ends at the
-first step where the task's success criterion holds, or at the task's time limit.
+first step where the task's success criterion holds, or at the task's time limit. The flow
+noise of re-plan k of an episode is seeded by (seed, episode seed, k), and each worker steps
+fixed groups of `batch` episodes in lockstep with one batched policy call per round, so the
+outcomes depend on the episodes and `batch`, never on the number of workers or their timing.
 
 With `states_from` (a dataset made by `rsclviz generate`), the episodes are instead the
 initial states and scenes of that dataset's episodes of the task: a policy evaluated on its own
@@ -24,12 +27,13 @@ episode: seed, family, variant, success, length.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -109,68 +113,109 @@ def dataset_episodes(data: str | os.PathLike, task: str, episodes: int, families
 Policy = Callable[[dict[str, np.ndarray], dict[str, np.ndarray], str], np.ndarray]
 """A policy maps (images {camera: uint8 [H, W, 3]}, observation, instruction) -> actions [K, 7]."""
 
+BatchPolicy = Callable[[list, list, list, list], Sequence[np.ndarray]]
+"""A batch policy maps lists of B (images, observation, instruction, key) -> B action chunks [K, 7].
+key = (episode seed, re-plan index): a sampling policy draws its noise from it, so an episode's
+outcome does not depend on which other episodes share its batch or its worker process."""
+
+BATCH = 8  # episodes stepped in lockstep per worker: their policy calls are batched
+
+
+def batched(policy: Policy) -> BatchPolicy:
+    """A per-episode `Policy` as a `BatchPolicy` (one call per episode of the batch)."""
+    return lambda images, obs, texts, keys: [policy(i, o, t) for i, o, t in zip(images, obs, texts)]
+
 
 def rollout(policy: Policy, ep: EvalEpisode, image_size: int = 96, time_limit: int | None = None,
             cameras: tuple[str, ...] | None = None, record: bool = False) -> dict[str, Any]:
     """Run one episode; returns {success, length, ...} (+ the trajectory when `record`)."""
+    return rollout_batch(batched(policy), [ep], image_size, time_limit, cameras, record)[0]
+
+
+def rollout_batch(policy: BatchPolicy, eps: Sequence[EvalEpisode], image_size: int = 96,
+                  time_limit: int | None = None, cameras: tuple[str, ...] | None = None,
+                  record: bool = False) -> list[dict[str, Any]]:
+    """Run episodes in lockstep: at each round every unfinished episode renders its cameras, one
+    policy call returns all their chunks, and each episode executes its chunk (stopping at success
+    or its time limit). Returns one result per episode, as `rollout`."""
     from rsclviz.sim.env import TaskEnv
     from rsclviz.sim.model import CAMERAS
 
     cams = tuple(cameras or CAMERAS)
-    env = TaskEnv(ep.task, ep.family, ep.variant, ep.seed, image_size=image_size, cameras=cams)
-    limit = time_limit or TIME_LIMIT[ep.task]
-    obs = env.reset()
-    success, t, final = False, 0, {}
-    states, actions, frames, replan = [obs["state"]], [], [], []
+    envs: list[TaskEnv] = []
     try:
-        while t < limit and not success:
-            images = env.render()
-            if record:
-                frames.append(images)
-                replan.append(t)
-            chunk = np.asarray(policy(images, obs, env.instruction), dtype=np.float64)
-            if chunk.ndim != 2 or chunk.shape[1] != 7 or len(chunk) == 0:
-                raise RsclvizError(f"policy returned actions of shape {chunk.shape}, expected [K, 7]")
-            for a in chunk:
-                obs = env.step(a)
-                t += 1
-                actions.append(a)
-                states.append(obs["state"])
-                success, info = env.success()
-                success = bool(success)
-                if success or t >= limit:
-                    break
-        final = {k: float(v) for k, v in env.success()[1].items()}
+        for ep in eps:
+            envs.append(TaskEnv(ep.task, ep.family, ep.variant, ep.seed, image_size=image_size, cameras=cams))
+        n = len(eps)
+        limit = [time_limit or TIME_LIMIT[ep.task] for ep in eps]
+        obs = [env.reset() for env in envs]
+        success, t = [False] * n, [0] * n
+        states = [[o["state"]] for o in obs]
+        actions: list[list[np.ndarray]] = [[] for _ in eps]
+        frames: list[list[dict]] = [[] for _ in eps]
+        replan: list[list[int]] = [[] for _ in eps]
+        while active := [j for j in range(n) if t[j] < limit[j] and not success[j]]:
+            images = [envs[j].render() for j in active]
+            keys = [(eps[j].seed, len(replan[j])) for j in active]
+            for j, im in zip(active, images):
+                replan[j].append(t[j])
+                if record:
+                    frames[j].append(im)
+            chunks = policy(images, [obs[j] for j in active], [envs[j].instruction for j in active], keys)
+            for j, chunk in zip(active, chunks, strict=True):
+                chunk = np.asarray(chunk, dtype=np.float64)
+                if chunk.ndim != 2 or chunk.shape[1] != 7 or len(chunk) == 0:
+                    raise RsclvizError(f"policy returned actions of shape {chunk.shape}, expected [K, 7]")
+                for act in chunk:
+                    obs[j] = envs[j].step(act)
+                    t[j] += 1
+                    actions[j].append(act)
+                    states[j].append(obs[j]["state"])
+                    success[j] = bool(envs[j].success()[0])
+                    if success[j] or t[j] >= limit[j]:
+                        break
+        finals = [{k: float(v) for k, v in env.success()[1].items()} for env in envs]
     finally:
-        env.close()
-    out = {**asdict(ep), "success": success, "length": t, "final": final}
-    if record:
-        out["trajectory"] = {"states": np.array(states), "actions": np.array(actions).reshape(-1, 7),
-                             "frames": frames, "replan_steps": replan}
+        for env in envs:
+            env.close()
+    out = []
+    for j, ep in enumerate(eps):
+        r = {**asdict(ep), "success": success[j], "length": t[j], "final": finals[j]}
+        if record:
+            r["trajectory"] = {"states": np.array(states[j]), "actions": np.array(actions[j]).reshape(-1, 7),
+                               "frames": frames[j], "replan_steps": replan[j]}
+        out.append(r)
     return out
 
 
-def checkpoint_policy(run: str | os.PathLike, execute: int = 16, seed: int = 0) -> Policy:
-    """A `Policy` from a trained rsclviz checkpoint: re-plan every `execute` steps."""
+def noise_seed(seed: int, key: tuple[int, int]) -> int:
+    """The flow-matching noise seed of re-plan key[1] of the episode with seed key[0]."""
+    return int(np.random.SeedSequence([int(seed), int(key[0]), int(key[1]), EVAL_STREAM]).generate_state(1)[0])
+
+
+def checkpoint_policy(run: str | os.PathLike, execute: int = 16, seed: int = 0) -> BatchPolicy:
+    """A `BatchPolicy` from a trained rsclviz checkpoint: one batched forward pass per call,
+    noise from each request's key, the first `execute` actions of each chunk."""
     import torch
 
     from rsclviz.train.checkpoint import load_policy
 
     pol = load_policy(run)
     cams = list(pol.backbone.cameras)
-    calls = [0]
+    horizon, adim = pol.config.horizon, pol.vla.action_dim
 
-    def act(images, obs, instruction):
-        missing = [c for c in cams if c not in images]
+    def act(images, obs, texts, keys):
+        missing = sorted({c for im in images for c in cams if c not in im})
         if missing:
             raise RsclvizError(f"the environment does not render the camera(s) {missing}")
-        img = np.stack([images[c] for c in cams])[None]  # [1, V, H, W, 3]
+        img = np.stack([np.stack([im[c] for c in cams]) for im in images])  # [B, V, H, W, 3]
+        noise = torch.stack([torch.randn(horizon, adim, generator=torch.Generator().manual_seed(noise_seed(seed, k)))
+                             for k in keys])
         with torch.inference_mode():
-            tokens = pol.encode(img, [instruction])
-            state = torch.as_tensor(obs["state"], dtype=torch.float32)[None]
-            chunk = pol.predict(tokens, state, seed=seed * 100_003 + calls[0])
-        calls[0] += 1
-        return chunk[0, :execute].numpy()
+            tokens = pol.encode(img, list(texts))
+            state = torch.as_tensor(np.stack([o["state"] for o in obs]), dtype=torch.float32)
+            chunks = pol.predict(tokens, state, noise=noise)
+        return list(chunks[:, :execute].numpy())
 
     return act
 
@@ -188,23 +233,27 @@ def _init_worker(run: str, execute: int, seed: int, record: bool = False) -> Non
 
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    _WORKER["policy"] = zero_policy if run == "zero" else checkpoint_policy(run, execute, seed)
+    _WORKER["policy"] = batched(zero_policy) if run == "zero" else checkpoint_policy(run, execute, seed)
     _WORKER["record"] = record
 
 
-def _work(args: tuple[EvalEpisode, int]) -> dict[str, Any]:
-    ep, image_size = args
-    return rollout(_WORKER["policy"], ep, image_size=image_size, record=_WORKER.get("record", False))
+def _work(args: tuple[list[EvalEpisode], int]) -> list[dict[str, Any]]:
+    eps, image_size = args
+    return rollout_batch(_WORKER["policy"], eps, image_size=image_size, record=_WORKER.get("record", False))
 
 
 def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tuple[int, ...] = (0, 1, 2, 3),
              held_out: bool = False, seed: int = 0, workers: int = 2, image_size: int | None = None,
              execute: int = 16, progress: bool = True, record_rrd: str | os.PathLike | None = None,
-             states_from: str | os.PathLike | None = None) -> dict[str, Any]:
+             states_from: str | os.PathLike | None = None, batch: int = BATCH) -> dict[str, Any]:
     """Score a checkpoint (or `run="zero"`, the zero-action policy) on `episodes` episodes (of
     the evaluation seed stream, or of the dataset `states_from`: see the module doc); with
-    `record_rrd`, also write a Rerun recording of the rollouts (see `save_rollouts_rrd`)."""
-    from rsclviz.progress import track
+    `record_rrd`, also write a Rerun recording of the rollouts (see `save_rollouts_rrd`).
+
+    Episodes run in fixed consecutive groups of `batch` (stepped in lockstep, policy calls
+    batched), whatever the number of workers: batched float32 products differ from unbatched
+    ones in the last bits, so outcomes are a function of (episodes, batch) only."""
+    from rsclviz.progress import make_progress
 
     if run != "zero":
         from rsclviz.train.checkpoint import load_policy
@@ -215,16 +264,29 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         size = image_size or 96
     if not 1 <= execute <= 16:
         raise RsclvizError(f"--execute must be in 1..16, got {execute}")
+    if batch < 1:
+        raise RsclvizError(f"--batch must be >= 1, got {batch}")
     if states_from is None:
         specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
     else:
         eval_episodes(task, 1, tuple(families))  # the same task check
         specs = dataset_episodes(states_from, task, episodes, tuple(families), held_out, seed)
-    jobs = [(ep, size) for ep in specs]
+    jobs = [(specs[i:i + batch], size) for i in range(0, len(specs), batch)]
     record = record_rrd is not None
+    results: list[dict[str, Any]] = []
+
+    def collect(groups) -> None:
+        with make_progress() if progress else contextlib.nullcontext() as bar:
+            tid = bar.add_task(f"evaluate {task}", total=len(specs), info="") if progress else None
+            for group in groups:
+                results.extend(group)
+                if progress:
+                    bar.update(tid, advance=len(group),
+                               info=f"{sum(r['success'] for r in results)} successes")
+
     if workers <= 1:
         _init_worker(str(run), execute, seed, record)
-        results = [_work(j) for j in track(jobs, f"evaluate {task}", enabled=progress)]
+        collect(_work(j) for j in jobs)
     else:
         # an executor (not mp.Pool): a worker that dies raises BrokenProcessPool instead of
         # being respawned forever (e.g. when the calling script cannot be re-imported by spawn)
@@ -234,8 +296,7 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         try:
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                      initargs=(str(run), execute, seed, record)) as pool:
-                results = list(track(pool.map(_work, jobs), f"evaluate {task}", total=len(jobs),
-                                     enabled=progress))
+                collect(pool.map(_work, jobs))
         except BrokenProcessPool:
             raise RsclvizError("an evaluation worker process died (out of memory, or a script without "
                                "an `if __name__ == '__main__':` guard); try --workers 1") from None
@@ -244,7 +305,8 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         for r in results:
             r.pop("trajectory", None)
     return summarize(results, run=str(run), task=task, held_out=held_out, seed=seed, execute=execute,
-                     image_size=size, states_from=None if states_from is None else os.fspath(states_from))
+                     image_size=size, states_from=None if states_from is None else os.fspath(states_from),
+                     batch=batch)
 
 
 def _trained_image_size(info: dict) -> int:

@@ -130,6 +130,11 @@ def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_polic
     k = trained["successes"]
     p = fisher_exact([[k, 8 - k], [0, 8]], alternative="greater")[1]
     assert k >= 4 and p < 0.05, (k, [e["final"] for e in trained["per_episode"]])
+    # outcomes are a function of the episodes and the batch grouping, not of the workers
+    # (regression: the noise seed was a per-process call counter, so it depended on scheduling)
+    one = evaluate(run, "reach", episodes=8, workers=1, batch=3, progress=False, states_from=data)
+    two = evaluate(run, "reach", episodes=8, workers=2, batch=3, progress=False, states_from=data)
+    assert one["per_episode"] == two["per_episode"]
 
 
 def test_states_from_reads_a_generated_dataset_and_rejects_others(tmp_path, capsys):

@@ -21,6 +21,7 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="seed of the evaluation initial states")] = 0,
     workers: Annotated[int, typer.Option(help="rollout worker processes")] = 2,
     execute: Annotated[int, typer.Option(help="actions executed per predicted chunk of 16")] = 16,
+    batch: Annotated[int, typer.Option(help="episodes stepped together per worker (batched policy calls)")] = 8,
     out: Annotated[Optional[Path], typer.Option(help="output directory for eval.json")] = None,
     record_rrd: Annotated[bool, typer.Option(help="also write OUT/rollouts.rrd (cameras, states, actions)")] = False,
     states_from: Annotated[Optional[Path], typer.Option(
@@ -47,7 +48,7 @@ def evaluate(
         raise RsclvizError("--record-rrd needs --out (the recording is written to OUT/rollouts.rrd)")
     res = run_eval(checkpoint, task, episodes=episodes, families=fams, held_out=held_out_scenes,
                    seed=seed, workers=workers, execute=execute,
-                   record_rrd=None if not record_rrd else Path(out) / "rollouts.rrd", states_from=states_from)
+                   record_rrd=None if not record_rrd else Path(out) / "rollouts.rrd", states_from=states_from, batch=batch)
     lo, hi = res["ci95"]
     typer.echo(f"{task}: {res['successes']}/{res['episodes']} = {100 * res['success_rate']:.1f}% "
                f"(95% Wilson [{100 * lo:.1f}, {100 * hi:.1f}]), mean length {res['mean_length']:.0f} steps")

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 import torch.nn as nn
 
+from rsclviz.errors import RsclvizError
 from rsclviz.model.adapter import Adapter
 from rsclviz.model.config import TrainConfig
 from rsclviz.model.dit import ActionDecoder
@@ -65,11 +66,17 @@ class VLA(nn.Module):
 
     @torch.no_grad()
     def predict(self, tokens: torch.Tensor, state: torch.Tensor,
-                generator: torch.Generator | None = None, normalized: bool = False) -> torch.Tensor:
-        """Action chunk [B, H, A] (raw units unless `normalized`) from tokens and raw states [B, S]."""
+                generator: torch.Generator | None = None, normalized: bool = False,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Action chunk [B, H, A] (raw units unless `normalized`) from tokens and raw states [B, S],
+        integrated from `noise` [B, H, A] (default: standard normal from `generator`)."""
         h, _ = self.adapter(tokens)
         state_n = self.state_norm(state)
-        noise = torch.randn(tokens.shape[0], self.cfg.horizon, self.action_dim, generator=generator)
+        if noise is None:
+            noise = torch.randn(tokens.shape[0], self.cfg.horizon, self.action_dim, generator=generator)
+        elif noise.shape != (tokens.shape[0], self.cfg.horizon, self.action_dim):
+            raise RsclvizError(f"noise of shape {tuple(noise.shape)}, expected "
+                               f"{(tokens.shape[0], self.cfg.horizon, self.action_dim)}")
         a = euler_sample(lambda x, b: self.velocity(h, state_n, x, b), noise,
                          self.cfg.num_inference_steps, self.cfg.num_timestep_buckets)
         return a if normalized else self.action_norm.inverse(a)

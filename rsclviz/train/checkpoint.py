@@ -190,8 +190,12 @@ class Policy:
         return self.vla.embed(tokens)
 
     @torch.no_grad()
-    def predict(self, tokens: torch.Tensor, state: torch.Tensor, seed: int = 0) -> torch.Tensor:
-        """Raw-unit action chunks [B, H, A] from tokens and raw states [B, S] (4 Euler steps)."""
+    def predict(self, tokens: torch.Tensor, state: torch.Tensor, seed: int = 0,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw-unit action chunks [B, H, A] from tokens and raw states [B, S] (4 Euler steps),
+        starting from `noise` [B, H, A] (default: drawn from `seed`)."""
+        if noise is not None:
+            return self.vla.predict(tokens, state, noise=noise)
         return self.vla.predict(tokens, state, torch.Generator().manual_seed(seed))
 
     @torch.no_grad()
