@@ -101,11 +101,13 @@ def test_dead_workers_raise_instead_of_hanging():
 
 def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_policy(tmp_path):
     """End to end: generate 8 reach demonstrations, train the tiny model on them, and roll it out
-    from the same 8 initial states (--states-from). The tiny 32x32 backbone cannot localize new
-    targets (held-out states fail, see the README), so this measures whether training, the
-    checkpoint, action chunking and the rollout work together: a broken link (action units,
-    normalisation, chunk timing, camera order) drops the success rate to the zero policy's 0/8.
-    Measured: 6/8, 5/8, 6/8 for training seeds 0, 1, 2; the bar is significance (Fisher p < 0.05)."""
+    from the same 8 initial states (--states-from), under 3 evaluation seeds (flow noise). The
+    tiny 32x32 backbone cannot localize new targets (held-out states fail, see the README), so
+    this measures whether training, the checkpoint, action chunking and the rollout work
+    together: a broken link (action units, normalisation, chunk timing, camera order) drops the
+    success rate to the zero policy's 0. Measured: 19/24 (training seed 0, the one used here)
+    and 11/24 (seed 1); most failures end 3-7 cm from the target (2.5 cm needed). The bar is
+    significance against the zero policy (one-sided Fisher p < 0.05) and >= 25%."""
     from scipy.stats import fisher_exact
 
     from rsclviz.model.backbone import pretrain_backbone
@@ -122,19 +124,20 @@ def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_polic
                                               ckpt_every=3000), progress=False)
     assert main(["evaluate", str(run), "--task", "reach", "--episodes", "8", "--states-from", str(data),
                  "--workers", "1", "--out", str(tmp_path / "ev")]) == 0
-    trained = json.loads((tmp_path / "ev" / "eval.json").read_text())
-    assert trained["protocol"]["states_from"] == str(data)
+    first = json.loads((tmp_path / "ev" / "eval.json").read_text())
+    assert first["protocol"]["states_from"] == str(data)
+    runs = [first] + [evaluate(run, "reach", episodes=8, seed=s, workers=1, batch=4, progress=False,
+                               states_from=data) for s in (1, 2)]
     zero = evaluate("zero", "reach", episodes=8, workers=1, progress=False, states_from=data, image_size=32)
-    assert [e["seed"] for e in zero["per_episode"]] == [e["seed"] for e in trained["per_episode"]]
+    assert all([e["seed"] for e in r["per_episode"]] == [e["seed"] for e in zero["per_episode"]] for r in runs)
     assert zero["successes"] == 0
-    k = trained["successes"]
-    p = fisher_exact([[k, 8 - k], [0, 8]], alternative="greater")[1]
-    assert k >= 4 and p < 0.05, (k, [e["final"] for e in trained["per_episode"]])
-    # outcomes are a function of the episodes and the batch grouping, not of the workers
+    k, n = sum(r["successes"] for r in runs), 24
+    p = fisher_exact([[k, n - k], [0, n]], alternative="greater")[1]
+    assert k >= 6 and p < 0.05, (k, [[e["final"] for e in r["per_episode"]] for r in runs])
+    # outcomes are a function of the episodes, the seed and the batch grouping, not of the workers
     # (regression: the noise seed was a per-process call counter, so it depended on scheduling)
-    one = evaluate(run, "reach", episodes=8, workers=1, batch=3, progress=False, states_from=data)
-    two = evaluate(run, "reach", episodes=8, workers=2, batch=3, progress=False, states_from=data)
-    assert one["per_episode"] == two["per_episode"]
+    two = evaluate(run, "reach", episodes=8, seed=2, workers=2, batch=4, progress=False, states_from=data)
+    assert two["per_episode"] == runs[2]["per_episode"]
 
 
 def test_states_from_reads_a_generated_dataset_and_rejects_others(tmp_path, capsys):
