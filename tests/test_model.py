@@ -75,6 +75,25 @@ def test_backbone_save_load_roundtrip_and_corruption(tmp_path):
         load_backbone(tmp_path / "old.pt")
 
 
+def test_pretraining_frames_are_strided_to_fit_the_memory_budget(tmp_path):
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.model.backbone import _load_frames, pretrain_backbone
+    from test_train_fixtures import make_dataset
+
+    data = make_dataset(tmp_path / "data", episodes=2, length=40, size=32)  # 2 cameras, 32x32
+    ds = open_dataset(data)
+    frames = _load_frames(ds, ds.cameras, 3)
+    ep = ds.load_episode(1, images=True)
+    assert frames.shape == (2 * 2 * 14, 32, 32, 3)          # ceil(40 / 3) frames per camera
+    assert torch.equal(frames[-14:], torch.from_numpy(ep.images[ds.cameras[1]][::3]))
+    per_step = 2 * 32 * 32 * 3
+    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=1, batch_size=4, progress=False,
+                          max_frame_bytes=20 * per_step)  # 80 time steps -> 20 fit at stride 4
+    assert s["frame_stride"] == 4 and s["frames"] == 2 * 2 * 10
+    s = pretrain_backbone(data, tmp_path / "bb2", size="tiny", steps=1, batch_size=4, progress=False)
+    assert s["frame_stride"] == 1 and s["frames"] == 2 * 2 * 40
+
+
 def test_flow_matching_formulas():
     rng = np.random.default_rng(0)
     s = sample_time(200000, rng)

@@ -231,18 +231,37 @@ def nt_xent(z1: torch.Tensor, z2: torch.Tensor, temperature: float) -> torch.Ten
 
 
 def _load_frames(ds, cameras: list[str], stride: int) -> torch.Tensor:
-    frames = []
-    for i in ds.episode_indices:
+    """Every `stride`-th frame of every camera, uint8 [M, H, W, 3], decoded episode by episode
+    into one preallocated array (concatenating per-episode arrays peaked at twice the frames'
+    size: 4.0 GB instead of 1.8 GB on the paper preset)."""
+    counts = [len(range(0, ds.episode_length(i), stride)) * len(cameras) for i in ds.episode_indices]
+    out: np.ndarray | None = None
+    at = 0
+    for i, n in zip(ds.episode_indices, counts):
         ep = ds.load_episode(i, images=True, cameras=cameras)
         for c in cameras:
-            frames.append(ep.images[c][::stride])
-    return torch.from_numpy(np.concatenate(frames))
+            f = ep.images[c][::stride]
+            if out is None:
+                out = np.empty((sum(counts), *f.shape[1:]), np.uint8)
+            if f.shape[1:] != out.shape[1:]:
+                raise RsclvizError(f"{ds.root}: camera {c!r} frames are {f.shape[1:3]}, other frames "
+                                   f"{out.shape[1:3]}; pre-training needs one resolution")
+            out[at:at + len(f)] = f
+            at += len(f)
+    if out is None or at != len(out):
+        raise RsclvizError(f"{ds.root}: episode lengths disagree with the decoded frames")
+    return torch.from_numpy(out)
 
 
 def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str = "small",
                       steps: int | None = None, batch_size: int | None = None, seed: int = 0,
-                      frame_stride: int = 1, progress: bool = True, threads: int = 1) -> dict[str, Any]:
+                      frame_stride: int = 1, progress: bool = True, threads: int = 1,
+                      max_frame_bytes: int = 2 << 30) -> dict[str, Any]:
     """SimCLR-pre-train a backbone on the dataset's camera frames and save it to `out`.
+
+    Frames are held in memory as uint8: every `frame_stride`-th frame of every camera, the
+    stride raised (and reported in the summary) until they fit in `max_frame_bytes` (2 GiB:
+    the paper preset's 65k frames at 96x96 fit at stride 1; a 224x224 dataset keeps ~14k).
 
     `threads`: torch threads during pre-training (1: steadier than 2 on a shared 2-core machine).
 
@@ -263,10 +282,21 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     n_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        return _pretrain(ds, cfg, out, seed, frame_stride, progress)
+        return _pretrain(ds, cfg, out, seed, _fit_stride(ds, cfg.cameras, frame_stride, max_frame_bytes), progress)
     finally:
         torch.set_flush_denormal(False)
         torch.set_num_threads(n_threads)
+
+
+def _fit_stride(ds, cameras: list[str], stride: int, max_bytes: int) -> int:
+    """The smallest stride >= `stride` whose frames fit in `max_bytes`."""
+    if stride < 1:
+        raise RsclvizError(f"frame stride must be >= 1, got {stride}")
+    px = sum(int(np.prod(ds.camera_resolution(c))) * 3 for c in cameras)  # bytes per time step
+    lengths = [ds.episode_length(i) for i in ds.episode_indices]
+    while stride < max(lengths) and sum(len(range(0, n, stride)) for n in lengths) * px > max_bytes:
+        stride += 1
+    return stride
 
 
 def _pretrain(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int, progress: bool) -> dict[str, Any]:
@@ -309,7 +339,7 @@ def _pretrain(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int, progre
     summary = {"steps": cfg.steps, "batch_size": cfg.batch_size, "time_s": round(elapsed, 1),
                "first_loss": log[0]["loss"], "final_loss": float(np.mean([r["loss"] for r in log[-10:]])),
                "params": sum(p.numel() for p in model.encoder.parameters()),
-               "frames": int(frames.shape[0]), "dataset": os.fspath(ds.root)}
+               "frames": int(frames.shape[0]), "frame_stride": frame_stride, "dataset": os.fspath(ds.root)}
     write_json(out / "pretrain_summary.json", summary)
     return summary
 
