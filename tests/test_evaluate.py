@@ -64,6 +64,8 @@ def test_cli_zero_policy_writes_eval_json(tmp_path, capsys):
     assert res["successes"] == 0 and len(res["per_episode"]) == 2
     assert main(["evaluate", "zero", "--task", "fly"]) == 2
     assert "--task" in capsys.readouterr().err
+    assert main(["evaluate", "zero", "--task", "reach", "--batch", "0"]) == 2
+    assert "--batch must be >= 1" in capsys.readouterr().err
 
 
 @pytest.mark.filterwarnings("error::DeprecationWarning")
