@@ -162,7 +162,9 @@ def rollout_batch(policy: BatchPolicy, eps: Sequence[EvalEpisode], image_size: i
                 if record:
                     frames[j].append(im)
             chunks = policy(images, [obs[j] for j in active], [envs[j].instruction for j in active], keys)
-            for j, chunk in zip(active, chunks, strict=True):
+            if len(chunks) != len(active):
+                raise RsclvizError(f"the policy returned {len(chunks)} action chunks for {len(active)} episodes")
+            for j, chunk in zip(active, chunks):
                 chunk = np.asarray(chunk, dtype=np.float64)
                 if chunk.ndim != 2 or chunk.shape[1] != 7 or len(chunk) == 0:
                     raise RsclvizError(f"policy returned actions of shape {chunk.shape}, expected [K, 7]")

@@ -36,6 +36,30 @@ def test_expert_actions_succeed_and_zero_actions_fail(task):
     assert not bad["success"] and bad["length"] > len(expert.features["action"])
 
 
+def test_batched_rollouts_step_episodes_independently_and_check_the_policy():
+    from rsclviz.errors import RsclvizError
+    from rsclviz.evaluate import rollout_batch
+
+    eps = eval_episodes("reach", 3, (0, 1, 2), seed=3)
+    experts = [simulate("reach", ep.seed).features["action"] for ep in eps]
+    # episodes 0 and 1 replay their own expert's actions, episode 2 gets zeros
+    players = {eps[0].seed: replay_policy(experts[0]), eps[1].seed: replay_policy(experts[1]),
+               eps[2].seed: zero_policy}
+    calls = []
+
+    def policy(images, obs, texts, keys):
+        calls.append(list(keys))
+        return [players[k[0]](i, o, t) for i, o, t, k in zip(images, obs, texts, keys)]
+
+    res = rollout_batch(policy, eps, image_size=16)
+    assert [r["success"] for r in res] == [True, True, False]
+    assert res[2]["length"] == 140 and all(r["length"] <= len(a) for r, a in zip(res[:2], experts))
+    assert calls[0] == [(e.seed, 0) for e in eps] and calls[1] == [(e.seed, 1) for e in eps]
+    assert [k for k, _ in calls[-1]] == [eps[2].seed]  # finished episodes leave the batch
+    with pytest.raises(RsclvizError, match="returned 1 action chunks for 3 episodes"):
+        rollout_batch(lambda i, o, t, k: [np.zeros((16, 7))], eps, image_size=16)
+
+
 def test_episodes_are_fixed_by_the_seed_and_held_out_scenes_are_new():
     a = eval_episodes("reach", 6, (0, 1, 2, 3), seed=0)
     assert a == eval_episodes("reach", 6, (0, 1, 2, 3), seed=0)
