@@ -131,9 +131,10 @@ def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_polic
     tiny 32x32 backbone cannot localize new targets (held-out states fail, see the README), so
     this measures whether training, the checkpoint, action chunking and the rollout work
     together: a broken link (action units, normalisation, chunk timing, camera order) drops the
-    success rate to the zero policy's 0. Measured: 19/24 (training seed 0, the one used here)
-    and 11/24 (seed 1); most failures end 3-7 cm from the target (2.5 cm needed). The bar is
-    significance against the zero policy (one-sided Fisher p < 0.05) and >= 25%."""
+    success rate to the zero policy's 0. Measured: 19/24 (training seed 0, the one used here;
+    5, 7, 7 per evaluation seed) and 11/24 for training seed 1 (all with batch 8); most failures
+    end 3-7 cm from the target (2.5 cm needed). The bar is significance against the zero policy
+    (one-sided Fisher p < 0.05) and >= 25%."""
     from scipy.stats import fisher_exact
 
     from rsclviz.model.backbone import pretrain_backbone
