@@ -132,7 +132,7 @@ def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_polic
     this measures whether training, the checkpoint, action chunking and the rollout work
     together: a broken link (action units, normalisation, chunk timing, camera order) drops the
     success rate to the zero policy's 0. Measured: 19/24 (training seed 0, the one used here;
-    5, 7, 7 per evaluation seed) and 11/24 for training seed 1 (all with batch 8); most failures
+    5, 7, 7 per evaluation seed as run here) and 11/24 for training seed 1 (batch 8); most failures
     end 3-7 cm from the target (2.5 cm needed). The bar is significance against the zero policy
     (one-sided Fisher p < 0.05) and >= 25%."""
     from scipy.stats import fisher_exact
