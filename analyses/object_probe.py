@@ -106,12 +106,11 @@ def main() -> None:
         reps[name if name.startswith("ground") else f"{name}, pooled"] = (b.embeddings, b.episode)
 
     warnings.filterwarnings("ignore", module="sklearn")  # ill-conditioned folds at small alphas
-    header, baselines = ["Representation"], []
+    header = ["Representation"]
     cells = {name: [name] for name in reps}
     for task, objects in OBJECTS.items():
         for key, n in objects:
-            header.append(f"{task} {key.replace('_xy', '')} (cm)")
-            base_cm = None
+            header.append(f"{task} {key.replace('_xy', '')}: probe (mean) cm")
             for name, (x, ep) in reps.items():
                 rows = np.flatnonzero([metas[int(e)].get("task_name") == task for e in ep])
                 if len(np.unique(ep[rows])) < 10:
@@ -119,12 +118,14 @@ def main() -> None:
                     continue
                 y = np.stack([position(metas[int(e)]["layout"], key, n) for e in ep[rows]])
                 err, base = probe_rmse(x[rows].astype(np.float64), y, ep[rows])
-                cells[name].append(f"{100 * err:.1f}")
-                base_cm = 100 * base
-            baselines.append(f"{task} {key}: " + ("n/a" if base_cm is None else f"{base_cm:.1f} cm"))
+                cells[name].append(f"{100 * err:.1f} ({100 * base:.1f})")
     notes = ["RMSE of a ridge probe on held-out episodes (5-fold GroupKFold over episodes, ridge strength "
-             "by an inner GroupKFold); baseline = predicting the training folds' mean: " + "; ".join(baselines),
-             f"measured on {args.run} (models of training seed {args.seed}; all tokens every {STRIDE}th frame)"]
+             "by an inner GroupKFold), in brackets the RMSE of predicting the training folds' mean on the "
+             "same rows and folds",
+             f"measured on {args.run} (models of training seed {args.seed}; all tokens every {STRIDE}th frame, "
+             "pooled bundles at the pipeline's stride)",
+             "the models were trained on every episode's actions, so the held-out episodes are held out "
+             "from the probe, not from the representation: this can only flatter the learned rows"]
     write_markdown(args.out / "object_probe.md", "Object-position probe (RMSE, cm)", header,
                    [cells[name] for name in reps], notes)
     write_json(args.out / "object_probe.json", {"header": header, "rows": [cells[n] for n in reps],

@@ -41,6 +41,8 @@ from rsclviz.errors import RsclvizError
 
 EVAL_STREAM = 7_919  # an entropy word of the evaluation seed stream (the generator uses none)
 HELD_OUT_BASE = 10 ** 12  # held-out variants start here; generated ones are < seed * 1e6 + E
+EVAL_PROTOCOL = 2  # bump when the same checkpoint and episodes can give other outcomes (2: noise per
+#                    (episode, re-plan) key, lockstep batches; 1 drew noise from a per-process counter)
 TIME_LIMIT = {"open_door": 180, "pick_place": 180, "reach": 140}  # control steps (20 Hz)
 
 
@@ -116,7 +118,8 @@ Policy = Callable[[dict[str, np.ndarray], dict[str, np.ndarray], str], np.ndarra
 BatchPolicy = Callable[[list, list, list, list], Sequence[np.ndarray]]
 """A batch policy maps lists of B (images, observation, instruction, key) -> B action chunks [K, 7].
 key = (episode seed, re-plan index): a sampling policy draws its noise from it, so an episode's
-outcome does not depend on which other episodes share its batch or its worker process."""
+noise does not depend on the other episodes of its batch or on its worker process (its actions
+still may, in the last float32 bits: batched products round differently)."""
 
 BATCH = 8  # episodes stepped in lockstep per worker: their policy calls are batched
 
@@ -128,7 +131,8 @@ def batched(policy: Policy) -> BatchPolicy:
 
 def rollout(policy: Policy, ep: EvalEpisode, image_size: int = 96, time_limit: int | None = None,
             cameras: tuple[str, ...] | None = None, record: bool = False) -> dict[str, Any]:
-    """Run one episode; returns {success, length, ...} (+ the trajectory when `record`)."""
+    """Run one episode of a per-episode `Policy`; returns {success, length, ...} (+ the trajectory
+    when `record`). A `BatchPolicy` (e.g. `checkpoint_policy(run)`) goes to `rollout_batch`."""
     return rollout_batch(batched(policy), [ep], image_size, time_limit, cameras, record)[0]
 
 
@@ -268,6 +272,8 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         raise RsclvizError(f"--execute must be in 1..16, got {execute}")
     if batch < 1:
         raise RsclvizError(f"--batch must be >= 1, got {batch}")
+    if seed < 0:
+        raise RsclvizError(f"--seed must be >= 0, got {seed}")
     if states_from is None:
         specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
     else:
@@ -308,7 +314,7 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
             r.pop("trajectory", None)
     return summarize(results, run=str(run), task=task, held_out=held_out, seed=seed, execute=execute,
                      image_size=size, states_from=None if states_from is None else os.fspath(states_from),
-                     batch=batch)
+                     batch=batch, version=EVAL_PROTOCOL)
 
 
 def _trained_image_size(info: dict) -> int:

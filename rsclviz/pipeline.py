@@ -212,12 +212,12 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
     # 5. closed-loop evaluation (optional): both models on the identical initial states
     evals: dict[str, dict] = {}
     if cfg.eval_episodes > 0:
-        from rsclviz.evaluate import evaluate, summarize, write_eval
+        from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, write_eval
 
         for (kind, seed), run in runs.items():
             target = out / "eval" / f"{kind}-seed{seed}"
             ev_inputs = {"weights": _file_digest(run / "model.safetensors"), "n": cfg.eval_episodes,
-                         "tasks": list(gen_args.tasks)}
+                         "tasks": list(gen_args.tasks), "protocol": EVAL_PROTOCOL, "batch": BATCH}
 
             def stage_eval(run=run, target=target, seed=seed):
                 per_task = [evaluate(run, t, episodes=cfg.eval_episodes, seed=seed, workers=workers,

@@ -51,8 +51,19 @@ def test_batched_rollouts_step_episodes_independently_and_check_the_policy():
         calls.append(list(keys))
         return [players[k[0]](i, o, t) for i, o, t, k in zip(images, obs, texts, keys)]
 
-    res = rollout_batch(policy, eps, image_size=16)
+    res = rollout_batch(policy, eps, image_size=16, record=True)
     assert [r["success"] for r in res] == [True, True, False]
+    # each episode of the batch sees and does exactly what it does alone (renderers share one GL
+    # context; episodes leave the batch at different steps)
+    players = {eps[0].seed: replay_policy(experts[0]), eps[1].seed: replay_policy(experts[1]),
+               eps[2].seed: zero_policy}
+    for r, ep in zip(res, eps):
+        alone = rollout(players[ep.seed], ep, image_size=16, record=True)
+        assert alone["length"] == r["length"] and alone["final"] == r["final"]
+        assert np.array_equal(alone["trajectory"]["states"], r["trajectory"]["states"])
+        assert alone["trajectory"]["replan_steps"] == r["trajectory"]["replan_steps"]
+        assert all(np.array_equal(a[c], b[c]) for a, b in zip(alone["trajectory"]["frames"], r["trajectory"]["frames"])
+                   for c in a)
     assert res[2]["length"] == 140 and all(r["length"] <= len(a) for r, a in zip(res[:2], experts))
     assert calls[0] == [(e.seed, 0) for e in eps] and calls[1] == [(e.seed, 1) for e in eps]
     assert [k for k, _ in calls[-1]] == [eps[2].seed]  # finished episodes leave the batch
@@ -90,6 +101,8 @@ def test_cli_zero_policy_writes_eval_json(tmp_path, capsys):
     assert "--task" in capsys.readouterr().err
     assert main(["evaluate", "zero", "--task", "reach", "--batch", "0"]) == 2
     assert "--batch must be >= 1" in capsys.readouterr().err
+    assert main(["evaluate", "zero", "--task", "reach", "--seed", "-1"]) == 2
+    assert "--seed must be >= 0" in capsys.readouterr().err
 
 
 @pytest.mark.filterwarnings("error::DeprecationWarning")
@@ -131,10 +144,10 @@ def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_polic
     tiny 32x32 backbone cannot localize new targets (held-out states fail, see the README), so
     this measures whether training, the checkpoint, action chunking and the rollout work
     together: a broken link (action units, normalisation, chunk timing, camera order) drops the
-    success rate to the zero policy's 0. Measured: 19/24 (training seed 0, the one used here;
+    success rate to the zero policy's 0 (deterministic: 0/8, counted once per evaluation seed). Measured: 19/24 (training seed 0, the one used here;
     5, 7, 7 per evaluation seed as run here) and 11/24 for training seed 1 (batch 8); most failures
-    end 3-7 cm from the target (2.5 cm needed). The bar is significance against the zero policy
-    (one-sided Fisher p < 0.05) and >= 25%."""
+    end 3-7 cm from the target (2.5 cm needed). The bar: >= 6/24 (25%), which is also one-sided
+    Fisher p < 0.05 against 0/24 if the rollouts were independent (they share 8 initial states)."""
     from scipy.stats import fisher_exact
 
     from rsclviz.model.backbone import pretrain_backbone

@@ -92,6 +92,8 @@ def test_pretraining_frames_are_strided_to_fit_the_memory_budget(tmp_path):
     assert s["frame_stride"] == 4 and s["frames"] == 2 * 2 * 10
     s = pretrain_backbone(data, tmp_path / "bb2", size="tiny", steps=1, batch_size=4, progress=False)
     assert s["frame_stride"] == 1 and s["frames"] == 2 * 2 * 40
+    with pytest.raises(RsclvizError, match="even one frame per episode"):
+        pretrain_backbone(data, tmp_path / "bb3", size="tiny", steps=1, progress=False, max_frame_bytes=per_step)
 
 
 def test_flow_matching_formulas():

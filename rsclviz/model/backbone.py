@@ -233,7 +233,7 @@ def nt_xent(z1: torch.Tensor, z2: torch.Tensor, temperature: float) -> torch.Ten
 def _load_frames(ds, cameras: list[str], stride: int) -> torch.Tensor:
     """Every `stride`-th frame of every camera, uint8 [M, H, W, 3], decoded episode by episode
     into one preallocated array (concatenating per-episode arrays peaked at twice the frames'
-    size: 4.0 GB instead of 1.8 GB on the paper preset)."""
+    size: 4.0 GB for 1.8 GB of frames on the paper preset; now 2.5 GB in all)."""
     counts = [len(range(0, ds.episode_length(i), stride)) * len(cameras) for i in ds.episode_indices]
     out: np.ndarray | None = None
     at = 0
@@ -294,8 +294,14 @@ def _fit_stride(ds, cameras: list[str], stride: int, max_bytes: int) -> int:
         raise RsclvizError(f"frame stride must be >= 1, got {stride}")
     px = sum(int(np.prod(ds.camera_resolution(c))) * 3 for c in cameras)  # bytes per time step
     lengths = [ds.episode_length(i) for i in ds.episode_indices]
-    while stride < max(lengths) and sum(len(range(0, n, stride)) for n in lengths) * px > max_bytes:
+    if not lengths:
+        raise RsclvizError(f"{ds.root}: no episodes to pre-train on")
+    size = lambda s: sum(len(range(0, n, s)) for n in lengths) * px  # noqa: E731
+    while stride < max(lengths) and size(stride) > max_bytes:
         stride += 1
+    if size(stride) > max_bytes:
+        raise RsclvizError(f"{ds.root}: even one frame per episode ({size(stride) / 2**30:.1f} GiB) exceeds "
+                           f"the {max_bytes / 2**30:.1f} GiB frame budget")
     return stride
 
 
