@@ -67,11 +67,11 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
         raise RsclvizError(f"{dataset.root}: no camera features for the pixels reference")
     emb, states, episode, frame, labels = [], [], [], [], []
     for i in track(eps, f"{kind} bundle", enabled=progress):
-        ep = dataset.load_episode(i, images=want_images)
-        rows = np.arange(0, ep.length, stride)
+        rows = np.arange(0, dataset.episode_length(i), stride)
+        ep = dataset.load_episode(i, images=want_images, frames=rows)  # images: the strided frames only
         st = np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows]
         if want_images:
-            views = [_downsample(ep.images[c][rows], pixel_size).reshape(len(rows), -1)
+            views = [_downsample(ep.images[c], pixel_size).reshape(len(rows), -1)
                      for c in dataset.cameras]
             emb.append(np.concatenate(views, axis=1))
         else:
@@ -205,12 +205,12 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     policy.vla.eval()
     with torch.inference_mode():
         for i in track(eps, f"extract {layer}", enabled=progress):
-            ep = dataset.load_episode(i, images=True, cameras=cams)
-            rows = np.arange(0, ep.length, stride)
+            rows = np.arange(0, dataset.episode_length(i), stride)
+            ep = dataset.load_episode(i, images=True, cameras=cams, frames=rows)  # strided frames only
             chunks = []
             for s0 in range(0, len(rows), batch_size):
                 r = rows[s0:s0 + batch_size]
-                images = np.stack([ep.images[c][r] for c in cams], axis=1)  # [B, V, H, W, 3]
+                images = np.stack([ep.images[c][s0:s0 + batch_size] for c in cams], axis=1)  # [B, V, H, W, 3]
                 tokens = policy.encode(images, [ep.task] * len(r))
                 if layer == "backbone":
                     chunks.append(_pool(tokens, pool))

@@ -93,6 +93,10 @@ def test_v3_round_trip_is_exact(v3):
             assert got.images[cam].dtype == np.uint8 and np.array_equal(got.images[cam], arr)
     only = ds.load_episode(2, cameras=["wrist"])
     assert list(only.images) == ["wrist"] and ds.load_episode(2, images=False).images == {}
+    some = ds.load_episode(2, frames=[3, 0, 5])  # decode only these frames, in this order
+    for cam, arr in eps[2].images.items():
+        assert np.array_equal(some.images[cam], arr[[3, 0, 5]])
+    assert np.array_equal(some.features["action"], eps[2].features["action"])  # features stay whole
     for key in ds.feature_keys:
         assert np.array_equal(ds.read_column(key), np.concatenate([e.features[key] for e in eps]))
 
@@ -439,6 +443,8 @@ def test_v21_with_mp4_camera_reads_through_the_same_api(tmp_path):
             assert np.array_equal(got.features[key], e.features[key])
         assert np.array_equal(got.images["wrist"], e.images["wrist"])
         assert_video_close(got.images["front"], e.images["front"])
+        sub = ds.load_episode(e.index, frames=[e.length - 1, 1])
+        assert all(np.array_equal(sub.images[c], got.images[c][[e.length - 1, 1]]) for c in got.images)
     frames = list(ds.iter_frames(episodes=[1]))
     assert [f["frame_index"] for f in frames] == list(range(eps[1].length))
     assert frames[0]["index"] == eps[0].length and frames[0]["task"] == TASKS[1]
@@ -580,6 +586,9 @@ def test_unknown_episode_and_feature_are_errors(v3):
         ds.read_column("observation.images.left")
     with pytest.raises(RsclvizError, match="no camera 'top'"):
         ds.load_episode(0, cameras=["top"])
+    n = ds.episode_length(0)
+    with pytest.raises(RsclvizError, match=f"has {n} frames, asked for frame {n}"):
+        ds.load_episode(0, frames=[0, n])
 
 
 # -- rsclviz dataset info -----------------------------------------------------------------------

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -158,10 +158,21 @@ class Dataset:
         return dict(metas[self._position[loc.index]] or {})
 
     # -- data -------------------------------------------------------------------------------
-    def load_episode(self, i: int, images: bool = True, cameras: list[str] | None = None) -> Episode:
-        """Episode i: features [T] / [T, D] (as in info.json), images uint8 [T, H, W, 3]."""
+    def load_episode(self, i: int, images: bool = True, cameras: list[str] | None = None,
+                     frames: Sequence[int] | None = None) -> Episode:
+        """Episode i: features [T] / [T, D] (as in info.json), images uint8 [T, H, W, 3].
+
+        `frames` (frame indices): decode only those images, so images[cam] is [len(frames), H, W, 3]
+        in that order (features stay [T]; such an Episode is for reading, not for writing back);
+        PNG frames not asked for are never decoded."""
         loc = self._loc(i)
-        features, frames, task_index = self._read_episode(loc, images, cameras)
+        if frames is not None:
+            frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+            bad = frames[(frames < 0) | (frames >= loc.length)]
+            if len(bad):
+                raise RsclvizError(f"{self.root}: episode {loc.index} has {loc.length} frames, "
+                                   f"asked for frame {int(bad[0])}")
+        features, frames, task_index = self._read_episode(loc, images, cameras, frames)
         task = (loc.tasks[0] if loc.tasks else
                 self._layout.tasks.get(int(task_index[0]), "") if len(task_index) else "")
         return Episode(index=loc.index, task=task, features=features, images=frames,
@@ -246,7 +257,8 @@ class Dataset:
         table = self._read_rows(loc.data_file, loc.row_offset, loc.row_offset + loc.length, keys)
         return {k: _to_numpy(table.column(k), self.features[k]) for k in keys}
 
-    def _read_episode(self, loc: EpisodeLoc, images: bool, cameras: list[str] | None
+    def _read_episode(self, loc: EpisodeLoc, images: bool, cameras: list[str] | None,
+                      subset: np.ndarray | None = None
                       ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
         cams = [] if not images else (self.cameras if cameras is None else list(cameras))
         keys = {cam: self.camera_key(cam) for cam in cams}
@@ -258,11 +270,12 @@ class Dataset:
         frames = {}
         for cam, key in keys.items():
             if self.features[key]["dtype"] == "image":
-                frames[cam] = decode_image_column(table.column(key), self.root,
-                                                  f"{loc.data_file} column {key}")
-            else:
+                col = table.column(key) if subset is None else table.column(key).take(pa.array(subset))
+                frames[cam] = decode_image_column(col, self.root, f"{loc.data_file} column {key}")
+            else:  # a video decodes sequentially anyway: decode the episode, keep the subset
                 vpath, start_s = loc.videos[key]
-                frames[cam] = decode_frames(vpath, loc.length, self.fps, start_s)
+                video = decode_frames(vpath, loc.length, self.fps, start_s)
+                frames[cam] = video if subset is None else video[subset]
         return features, frames, task_index
 
     def _load_rsclviz_meta(self) -> dict[str, Any]:

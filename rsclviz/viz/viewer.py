@@ -300,13 +300,14 @@ def _read_cameras(dataset: Any, episode: np.ndarray, frame: np.ndarray, cameras:
     segments = np.split(np.arange(len(episode)), bounds)
     for rows in track(segments, "camera frames", enabled=progress):
         e = int(episode[rows[0]])
-        ep = dataset.load_episode(e, images=True, cameras=cameras)
         fr = frame[rows]
-        if fr.max() >= ep.length:
-            raise RsclvizError(f"{dataset.root}: episode {e} has {ep.length} frames but the "
+        length = dataset.episode_length(e)
+        if fr.max() >= length:
+            raise RsclvizError(f"{dataset.root}: episode {e} has {length} frames but the "
                                f"bundle refers to frame {int(fr.max())}")
+        ep = dataset.load_episode(e, images=True, cameras=cameras, frames=fr)  # only the bundle's frames
         for c in cameras:
-            for r, jpg in zip(rows, _jpeg(ep.images[c][fr], quality)):
+            for r, jpg in zip(rows, _jpeg(ep.images[c], quality)):
                 out[c][int(r)] = jpg
     return out
 
