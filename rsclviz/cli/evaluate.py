@@ -18,7 +18,7 @@ def evaluate(
     episodes: Annotated[int, typer.Option(help="evaluation episodes")] = 50,
     families: Annotated[Optional[str], typer.Option(help="scene families (ids or names), default all")] = None,
     held_out_scenes: Annotated[bool, typer.Option(help="scene variants never used for training data")] = False,
-    seed: Annotated[int, typer.Option(help="seed of the evaluation initial states")] = 0,
+    seed: Annotated[int, typer.Option(help="seed of the evaluation initial states and of the flow noise")] = 0,
     workers: Annotated[int, typer.Option(help="rollout worker processes")] = 2,
     execute: Annotated[int, typer.Option(help="actions executed per predicted chunk of 16")] = 16,
     batch: Annotated[int, typer.Option(help="episodes stepped together per worker (batched policy calls)")] = 8,
