@@ -66,16 +66,19 @@ def token_features(run, seed: int, ds) -> dict[str, tuple[np.ndarray, np.ndarray
     from rsclviz.train.data import TrainData
 
     out = {}
+    read: dict[str, tuple[torch.Tensor, np.ndarray]] = {}  # backbone fingerprint -> (tokens, episode)
     for name, key in (("action prediction only", "action_only"), ("RS-CL", "rscl")):
         pol = load_policy(run / "runs" / f"{key}-seed{seed}")
-        cache = FeatureCache.open_or_build(ds, pol.backbone, run / "cache")
-        data = TrainData.from_cache(ds, cache, pol.config.horizon)
-        rows = np.flatnonzero(data.frame % STRIDE == 0)
+        if pol.backbone.fingerprint not in read:  # the pipeline's models share one backbone
+            cache = FeatureCache.open_or_build(ds, pol.backbone, run / "cache")
+            data = TrainData.from_cache(ds, cache, pol.config.horizon)
+            rows = np.flatnonzero(data.frame % STRIDE == 0)
+            read[pol.backbone.fingerprint] = (data.tokens_fn(rows), data.episode[rows])
+        tokens, episode = read[pol.backbone.fingerprint]
         with torch.inference_mode():
-            tokens = data.tokens_fn(rows)
-            h = torch.cat([pol.vla.embed(tokens[s:s + 256])["h"] for s in range(0, len(rows), 256)])
-        out.setdefault("pre-trained backbone", (tokens.flatten(1).numpy(), data.episode[rows]))
-        out[name] = (h.flatten(1).numpy(), data.episode[rows])
+            h = torch.cat([pol.vla.embed(tokens[s:s + 256])["h"] for s in range(0, len(tokens), 256)])
+        out.setdefault("pre-trained backbone", (tokens.flatten(1).numpy(), episode))
+        out[name] = (h.flatten(1).numpy(), episode)
     return out
 
 

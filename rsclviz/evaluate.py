@@ -66,16 +66,22 @@ def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def eval_episodes(task: str, episodes: int, families: tuple[int, ...], seed: int = 0,
-                  held_out: bool = False) -> list[EvalEpisode]:
-    """The evaluation episodes (see module doc); identical for every checkpoint."""
-    from rsclviz.sim.plan import episode_variant
+def _check_request(task: str, episodes: int) -> None:
+    """One-line errors for an unknown task or a non-positive episode count."""
     from rsclviz.sim.tasks import TASK_NAMES
 
     if task not in TASK_NAMES:
         raise RsclvizError(f"--task: unknown task {task!r} (choose from {', '.join(TASK_NAMES)})")
     if episodes < 1:
         raise RsclvizError(f"--episodes must be >= 1, got {episodes}")
+
+
+def eval_episodes(task: str, episodes: int, families: tuple[int, ...], seed: int = 0,
+                  held_out: bool = False) -> list[EvalEpisode]:
+    """The evaluation episodes (see module doc); identical for every checkpoint."""
+    from rsclviz.sim.plan import episode_variant
+
+    _check_request(task, episodes)
     out = []
     for i in range(episodes):
         s = int(np.random.SeedSequence([int(seed), i, EVAL_STREAM]).generate_state(1)[0])
@@ -91,8 +97,7 @@ def dataset_episodes(data: str | os.PathLike, task: str, episodes: int, families
     `held_out` swaps each scene variant for one the generator never uses (same physics)."""
     from rsclviz.datasets.reader import open_dataset
 
-    if episodes < 1:
-        raise RsclvizError(f"--episodes must be >= 1, got {episodes}")
+    _check_request(task, episodes)
     ds = open_dataset(data)
     out: list[EvalEpisode] = []
     for i in ds.episode_indices:
@@ -277,7 +282,6 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
     if states_from is None:
         specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
     else:
-        eval_episodes(task, 1, tuple(families))  # the same task check
         specs = dataset_episodes(states_from, task, episodes, tuple(families), held_out, seed)
     jobs = [(specs[i:i + batch], size) for i in range(0, len(specs), batch)]
     record = record_rrd is not None
