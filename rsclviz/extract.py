@@ -105,57 +105,162 @@ def _bundle_labels(dataset, i: int, rows: np.ndarray, task: str) -> dict:
             "group": np.full(len(rows), str(meta.get("task_name", task)))}
 
 
-def capture(module, layer_name: str, batches, run=None):
-    """Stack what the submodule `layer_name` of `module` outputs while `run(batch)` is called
-    for each batch (default: `module(batch)` or `module(**batch)` for dicts).
+LAYOUTS = ("batch-first", "sequence-first")
 
-    Runs in eval mode under `torch.inference_mode()`; a tuple/list output keeps its first
-    tensor, a dict output its "last_hidden_state" or first tensor. Returns the outputs
-    concatenated along dim 0 (a torch.Tensor). A name that does not exist fails with the closest
-    existing names.
-    """
+
+class _Captured(Exception):
+    """Raised by the hook of `capture(..., stop=True)` to end a forward pass once it has what it needs."""
+
+
+def _batch_size(batch) -> int | None:
+    """The number of samples in a batch when it can be read off: a tensor/array's first dim, or
+    the first tensor/array (or list of strings) among a dict's values; None otherwise."""
+    import torch
+
+    if isinstance(batch, (torch.Tensor, np.ndarray)):
+        return int(batch.shape[0]) if batch.ndim else None
+    if isinstance(batch, dict):
+        for v in batch.values():
+            if isinstance(v, (torch.Tensor, np.ndarray)) and v.ndim:
+                return int(v.shape[0])
+    return None
+
+
+def require_module(module, layer_name: str) -> None:
+    """RsclvizError naming the closest submodule names when `layer_name` is not one of them."""
     import difflib
 
+    names = [n for n, _ in module.named_modules() if n]
+    if layer_name not in names:
+        close = difflib.get_close_matches(layer_name, names, n=5, cutoff=0.4)
+        hint = f"; close matches: {', '.join(close)}" if close else ""
+        raise RsclvizError(f"no module named {layer_name!r} in {type(module).__name__}{hint}")
+
+
+def capture(module, layer_name: str, batches, run=None, layout="batch-first", argument=None,
+            stop: bool = False):
+    """Stack what the submodule `layer_name` of `module` computes while `run(batch)` is called
+    for each batch (default: `module(batch)`, or `module(**batch)` for dicts).
+
+    - What is captured: the submodule's output (a tuple/list keeps its first tensor, a dict its
+      "last_hidden_state" or first tensor), or with `argument=` one input of its forward: a
+      keyword name (e.g. "global_cond") or a positional index.
+    - `layout` of the captured tensor: "batch-first" [B, ...] (default), "sequence-first"
+      [S, B, ...] (e.g. ACT's encoder, `nn.Transformer*` with batch_first=False; returned as
+      [B, S, ...]), or a callable tensor -> [B, ...] for anything else.
+    - `stop=True` ends each forward pass as soon as the layer has run (the rest of the model,
+      e.g. a denoising loop, is skipped; the batch's outputs are then not computed).
+
+    Runs in eval mode under `torch.inference_mode()`. Exactly one capture per batch is
+    required: a module that never ran, ran for only some batches (a policy serving actions from
+    a queue runs its model once per chunk) or ran several times per batch (a denoising loop)
+    fails with what to do; so does a captured batch size that differs from the batch's.
+    Returns the per-batch tensors concatenated along the batch dim (a torch.Tensor, on the CPU).
+    A name that does not exist fails with the closest existing names.
+    """
     import torch
 
     names = dict(module.named_modules())
-    if layer_name not in names:
-        close = difflib.get_close_matches(layer_name, [n for n in names if n], n=5, cutoff=0.4)
-        hint = f"; close matches: {', '.join(close)}" if close else ""
-        raise RsclvizError(f"no module named {layer_name!r} in {type(module).__name__}{hint}")
+    require_module(module, layer_name)
+    if not callable(layout) and layout not in LAYOUTS:
+        raise RsclvizError(f"layout must be one of {LAYOUTS} or a callable, got {layout!r}")
     outputs = []
 
     def first_tensor(out):
         if isinstance(out, torch.Tensor):
             return out
-        if isinstance(out, dict):
+        if isinstance(out, dict) and out:
             out = out.get("last_hidden_state", next(iter(out.values())))
             return first_tensor(out)
         if isinstance(out, (tuple, list)) and out:
             return first_tensor(out[0])
         raise RsclvizError(f"{layer_name!r} returned {type(out).__name__}, not a tensor")
 
-    def hook(_mod, _inp, out):
-        outputs.append(first_tensor(out).detach().cpu())
+    def to_batch_first(x):
+        if callable(layout):
+            x = layout(x)
+            if not isinstance(x, torch.Tensor):
+                raise RsclvizError(f"the layout callable returned {type(x).__name__}, not a tensor")
+            return x
+        if layout == "sequence-first":
+            if x.ndim < 2:
+                raise RsclvizError(f"{layer_name!r}: a sequence-first output needs >= 2 dims, "
+                                   f"got shape {tuple(x.shape)}")
+            return x.transpose(0, 1)
+        return x
 
-    handle = names[layer_name].register_forward_hook(hook)
+    def keep(x):
+        outputs.append(to_batch_first(first_tensor(x)).detach().float().cpu())
+        if stop:
+            raise _Captured
+
+    def output_hook(_mod, _inp, out):
+        keep(out)
+
+    def input_hook(_mod, args, kwargs):
+        if isinstance(argument, int):
+            if argument >= len(args):
+                raise RsclvizError(f"{layer_name!r} was called with {len(args)} positional "
+                                   f"argument(s); argument={argument} does not exist")
+            keep(args[argument])
+        elif argument in kwargs:
+            keep(kwargs[argument])
+        else:
+            raise RsclvizError(f"{layer_name!r} was called without the keyword argument "
+                               f"{argument!r} (got {sorted(kwargs)})")
+
+    target = names[layer_name]
+    handle = (target.register_forward_hook(output_hook) if argument is None
+              else target.register_forward_pre_hook(input_hook, with_kwargs=True))
     was_training = module.training
     module.eval()
+    n_batches = 0
     try:
         with torch.inference_mode():
             for batch in batches:
-                if run is not None:
-                    run(batch)
-                elif isinstance(batch, dict):
-                    module(**batch)
-                else:
-                    module(batch)
+                before = len(outputs)
+                try:
+                    if run is not None:
+                        run(batch)
+                    elif isinstance(batch, dict):
+                        module(**batch)
+                    else:
+                        module(batch)
+                except _Captured:
+                    pass
+                n_batches += 1
+                _check_one_capture(layer_name, len(outputs) - before, n_batches, len(outputs),
+                                   stop)
+                size = _batch_size(batch)
+                got = outputs[-1].shape[0] if outputs[-1].ndim else None
+                if size is not None and got != size:
+                    raise RsclvizError(
+                        f"{layer_name!r}: captured a tensor of shape {tuple(outputs[-1].shape)} for "
+                        f"a batch of {size} samples: its batch dimension is not first; pass "
+                        "layout='sequence-first' (e.g. ACT's encoder) or a callable returning [B, ...]")
     finally:
         handle.remove()
         module.train(was_training)
     if not outputs:
-        raise RsclvizError(f"{layer_name!r} produced no output (no batches, or it never ran)")
+        raise RsclvizError(f"{layer_name!r} produced no output (no batches given)")
     return torch.cat(outputs, dim=0)
+
+
+def _check_one_capture(layer_name: str, got: int, n_batches: int, total: int, stop: bool) -> None:
+    """One capture per batch, or an error that says why not and what to do."""
+    if got == 1:
+        return
+    if got == 0:
+        raise RsclvizError(
+            f"{layer_name!r} did not run for batch {n_batches} ({total} captures so far): `run` did "
+            "not run the model on it. A policy that serves actions from a queue (LeRobot's "
+            "select_action runs the model once per action chunk) must be run once per sample, e.g. "
+            "run=lambda b: policy.predict_action_chunk(b); or the layer is not on the inference path")
+    raise RsclvizError(
+        f"{layer_name!r} ran {got} times for batch {n_batches}: the model calls it several times "
+        "per forward pass (e.g. a denoising loop); pass stop=True to keep the first call and "
+        "skip the rest of the forward pass" + ("" if not stop else " (stop was set: is `run` "
+                                                "swallowing exceptions?)"))
 
 
 def _pool(x, pool: str, w=None):
@@ -242,52 +347,88 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
 
 
 def is_checkpoint(path) -> bool:
-    """A training run or checkpoint directory (it holds config.json and model.safetensors)."""
-    from pathlib import Path
+    """A directory of a supported checkpoint kind (rsclviz or LeRobot); see rsclviz.checkpoints.
 
-    p = Path(path)
-    return p.is_dir() and (p / "config.json").is_file()
+    An unsupported directory raises RsclvizError; a file (a bundle) is not a checkpoint."""
+    from rsclviz.checkpoints import checkpoint_kind
+
+    return checkpoint_kind(path) is not None
+
+
+def extract_checkpoint(path, dataset, layer: str | None = None, layout: str | None = None,
+                       pool: str = "mean", stride: int = 16, episodes=None,
+                       batch_size: int | None = None, progress: bool = False) -> Bundle:
+    """The conditioning-embedding bundle of any supported checkpoint on `dataset`.
+
+    rsclviz checkpoints: `checkpoint_bundle` (layer one of LAYERS, default adapter); LeRobot
+    policies: `rsclviz.lerobot_policy.lerobot_bundle` (layer a module name, default per policy
+    type; `layout` only applies there)."""
+    from rsclviz.checkpoints import checkpoint_kind
+
+    kind = checkpoint_kind(path)
+    if kind == "lerobot":
+        from rsclviz.lerobot_policy import lerobot_bundle
+
+        return lerobot_bundle(path, dataset, layer=layer, layout=layout, pool=pool, stride=stride,
+                              episodes=episodes, batch_size=batch_size or 32, progress=progress)
+    if kind != "rsclviz":
+        raise RsclvizError(f"{path}: not a checkpoint directory")
+    if layout is not None:
+        raise RsclvizError("--layout applies to LeRobot checkpoints (rsclviz layers are batch-first)")
+    return checkpoint_bundle(path, dataset, layer=layer or "adapter", pool=pool, stride=stride,
+                             episodes=episodes, batch_size=batch_size or 64, progress=progress)
 
 
 def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None = None,
-                    stride: int = 16, progress: bool = False) -> list[Bundle]:
+                    stride: int = 16, progress: bool = False, layer: str | None = None,
+                    layout: str | None = None) -> list[Bundle]:
     """The bundles to analyze, in the paper's row order: the pre-trained backbone reference,
-    then each input (a bundle .npz, or a checkpoint extracted on `data` at its adapter output),
-    then the ground-truth state reference.
+    then each input (a bundle .npz, or a checkpoint extracted on `data` at its conditioning
+    layer: rsclviz's adapter output, a LeRobot policy's per-type default, or `layer`), then the
+    ground-truth state reference.
 
-    references None = automatic: "backbone" when a checkpoint is among the inputs and "proprio"
-    when `data` is given; an explicit tuple must be satisfiable (else RsclvizError).
+    references None = automatic: "backbone" when an rsclviz checkpoint is among the inputs (its
+    frozen pre-trained backbone; LeRobot policies fine-tune theirs, so they have none) and
+    "proprio" when `data` is given; an explicit tuple must be satisfiable (else RsclvizError).
     """
     from pathlib import Path
 
+    from rsclviz.checkpoints import checkpoint_kind
     from rsclviz.datasets.reader import open_dataset
 
-    ckpts = [p for p in inputs if is_checkpoint(p)]
+    kinds = {}
     for p in inputs:
         if not Path(p).exists():
             raise RsclvizError(f"{p}: no such file or directory")
-        if not is_checkpoint(p) and not Path(p).is_file():
-            raise RsclvizError(f"{p}: neither a bundle (.npz) nor a checkpoint directory (config.json)")
+        kinds[p] = checkpoint_kind(p)  # unsupported directories and pickles fail here
+    ckpts = [p for p in inputs if kinds[p] is not None]
+    native = [p for p in ckpts if kinds[p] == "rsclviz"]
     if ckpts and data is None:
         raise RsclvizError(f"{ckpts[0]}: a checkpoint input needs --data (the dataset to extract on)")
     auto = references is None
-    refs = (("backbone",) if ckpts else ()) + (("proprio",) if data is not None else ()) if auto \
+    refs = (("backbone",) if native else ()) + (("proprio",) if data is not None else ()) if auto \
         else tuple(references)
     unknown = [r for r in refs if r not in ("backbone", "proprio")]
     if unknown:
         raise RsclvizError(f"--references: unknown {unknown}; choose from backbone, proprio, none")
-    if "backbone" in refs and not ckpts:
-        raise RsclvizError("--references backbone needs a checkpoint input (its frozen backbone)")
+    if "backbone" in refs and not native:
+        raise RsclvizError("--references backbone needs an rsclviz checkpoint input (its frozen "
+                           "pre-trained backbone; a LeRobot policy trains its own)")
     if "proprio" in refs and data is None:
         raise RsclvizError("--references proprio needs --data")
     ds = open_dataset(data) if data is not None else None
     out: list[Bundle] = []
     if "backbone" in refs:
-        b = checkpoint_bundle(ckpts[0], ds, layer="backbone", stride=stride, progress=progress)
+        b = checkpoint_bundle(native[0], ds, layer="backbone", stride=stride, progress=progress)
         out.append(_renamed(b, "pre-trained backbone"))
     for p in inputs:
-        out.append(checkpoint_bundle(p, ds, stride=stride, progress=progress) if is_checkpoint(p)
-                   else Bundle.load(p))
+        if kinds[p] is None:
+            out.append(Bundle.load(p))
+        else:
+            rs_layer = layer if kinds[p] == "lerobot" else (layer or "adapter")
+            out.append(extract_checkpoint(p, ds, layer=rs_layer,
+                                          layout=layout if kinds[p] == "lerobot" else None,
+                                          stride=stride, progress=progress))
     if "proprio" in refs:
         out.append(reference_bundle(ds, "proprio", stride=stride, progress=progress))
     return out

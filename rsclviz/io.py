@@ -22,6 +22,17 @@ def umask_mode(directory: bool = False) -> int:
     return (0o777 if directory else 0o666) & ~mask
 
 
+def check_output_file(path: str | os.PathLike) -> None:
+    """Refuse an output path that exists and is not a regular file (a directory, a symlink, a
+    device, a FIFO): outputs replace only regular files. Raises RsclvizError."""
+    from rsclviz.errors import RsclvizError
+
+    p = Path(path)
+    if p.is_symlink() or (p.exists() and not p.is_file()):
+        kind = "a symlink" if p.is_symlink() else "a directory" if p.is_dir() else "not a regular file"
+        raise RsclvizError(f"{p}: the output exists and is {kind}; refusing to replace it")
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path next to `path`; on success it is renamed to `path`.
@@ -30,6 +41,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     `suffix` is appended to the temporary name (some writers insist on an extension).
     """
     path = Path(path)
+    check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
     os.close(fd)
@@ -41,6 +53,30 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+@contextmanager
+def staged_outputs(out_dir: str | os.PathLike) -> Iterator[Path]:
+    """Yield an empty staging directory next to `out_dir`; on success every file written into
+    it is moved into `out_dir` (created if needed; existing non-regular targets are refused
+    before anything moves). On any exception nothing reaches `out_dir`."""
+    import shutil
+
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".staging", dir=out.parent))
+    try:
+        yield stage
+        files = sorted(p for p in stage.rglob("*") if p.is_file())
+        for f in files:
+            check_output_file(out / f.relative_to(stage))
+        out.mkdir(parents=True, exist_ok=True)
+        for f in files:
+            target = out / f.relative_to(stage)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(f, target)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def load_array_file(path: str | os.PathLike, kind: str, hint: str = ""):

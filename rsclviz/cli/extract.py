@@ -30,27 +30,35 @@ def parse_episodes(text: str | None) -> list[int] | None:
 
 @app.command("extract")
 def extract(
-    checkpoint: Annotated[Path, typer.Argument(help="training run or checkpoint directory")],
+    checkpoint: Annotated[Path, typer.Argument(help="rsclviz run/checkpoint dir or LeRobot policy checkpoint")],
     data: Annotated[Path, typer.Option(help="LeRobot dataset")],
     out: Annotated[Path, typer.Option(help="output bundle (.npz)")],
-    layer: Annotated[str, typer.Option(help="adapter (h, default), backbone, summary (w), projector (z)")] = "adapter",
-    pool: Annotated[str, typer.Option(help="token pooling: mean, summary (w), flatten")] = "mean",
+    layer: Annotated[Optional[str], typer.Option(help="rsclviz: adapter (h, default), backbone, summary (w), projector (z); LeRobot: a module name (MODULE:ARG for an input), default per policy type")] = None,
+    layout: Annotated[Optional[str], typer.Option(help="LeRobot --layer output layout: batch-first or sequence-first (default: the policy type's)")] = None,
+    pool: Annotated[str, typer.Option(help="token pooling: mean, summary (w, rsclviz adapter), flatten")] = "mean",
     stride: Annotated[int, typer.Option(help="every stride-th frame (16 = the paper's window)")] = 16,
     episodes: Annotated[Optional[str], typer.Option(help="episode indices, e.g. 0,3,5-8 (default: all)")] = None,
-    batch_size: Annotated[int, typer.Option(help="frames per forward pass")] = 64,
+    batch_size: Annotated[Optional[int], typer.Option(help="frames per forward pass (default 64 rsclviz, 32 LeRobot)")] = None,
 ) -> None:
     """Extract a checkpoint's conditioning embeddings on a dataset into an embedding bundle."""
     from rsclviz.datasets.reader import open_dataset
-    from rsclviz.extract import checkpoint_bundle
+    from rsclviz.checkpoints import checkpoint_kind
+    from rsclviz.extract import extract_checkpoint
+    from rsclviz.io import check_output_file
 
+    check_output_file(out)
+    if checkpoint_kind(checkpoint) is None:
+        raise RsclvizError(f"{checkpoint}: not a checkpoint directory (a bundle file needs no extraction)")
+    if batch_size is not None and batch_size < 1:
+        raise RsclvizError(f"--batch-size must be >= 1, got {batch_size}")
     ds = open_dataset(data)
     eps = parse_episodes(episodes)
     if eps is not None:
         unknown = sorted(set(eps) - set(ds.episode_indices))
         if unknown:
             raise RsclvizError(f"--episodes: {unknown[:5]} not in {data}")
-    b = checkpoint_bundle(checkpoint, ds, layer=layer, pool=pool, stride=stride, episodes=eps,
-                          batch_size=batch_size, progress=True)
+    b = extract_checkpoint(checkpoint, ds, layer=layer, layout=layout, pool=pool, stride=stride,
+                           episodes=eps, batch_size=batch_size, progress=True)
     b.save(out)
     typer.echo(f"wrote {out}: N={b.n}, d={b.embeddings.shape[1]}, episodes={b.n_episodes}, "
-               f"layer={layer}, pool={pool}")
+               f"layer={b.meta.get('layer')}, pool={pool}")

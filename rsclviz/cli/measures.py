@@ -103,11 +103,15 @@ def analyze(
     figures: Annotated[bool, typer.Option(help="write figures (PNG + PDF) next to the report")] = True,
     projections: Annotated[str, typer.Option(help="trajectory figures: comma list of tsne, umap, pca, or none")] = "tsne,umap",
     figure_task: Annotated[Optional[str], typer.Option(help="task (or group id) drawn in trajectory figures; default: the door task, else the first group")] = None,
+    layer: Annotated[Optional[str], typer.Option(help="checkpoint layer: rsclviz adapter/backbone/summary/projector; LeRobot a module name (default per policy type)")] = None,
+    layout: Annotated[Optional[str], typer.Option(help="LeRobot --layer output layout: batch-first or sequence-first")] = None,
 ) -> None:
     """Compute CKNNA, task-phase and scene KNN accuracy for each input; write a report and figures.
 
-    Inputs are bundles or checkpoints (extracted on --data at the adapter output); with --data
-    the pre-trained backbone and the ground-truth state are added as reference rows."""
+    Inputs are bundles or checkpoints: rsclviz runs (extracted on --data at the adapter output)
+    or LeRobot policies (at their conditioning layer); with --data the ground-truth state, and
+    for rsclviz checkpoints the pre-trained backbone, are added as reference rows. Nothing is
+    written to --out unless the whole report (and its figures) could be made."""
     from rsclviz.progress import make_progress
     from rsclviz.report import Protocol, build_report, check_measurable, render_markdown, write_report
 
@@ -121,13 +125,20 @@ def analyze(
     bad = [m for m in methods if m not in ("tsne", "umap", "pca")]
     if bad:
         raise RsclvizError(f"--projections: unknown method(s) {bad}; choose from tsne, umap, pca, none")
+    if figures:
+        from rsclviz.viz.figures import require_figure_dependencies
+
+        require_figure_dependencies(methods)  # a missing library fails before any work
+    if out.exists() and not out.is_dir():
+        raise RsclvizError(f"--out {out}: exists and is not a directory")
     protocol = Protocol(k_cknna=k_cknna, k_knn=k_knn, n_phases=phases, knn_metric=knn_metric,
                         n_boot=n_boot, n_perm=n_perm, seed=seed)
     from rsclviz.extract import analysis_inputs
 
     refs = None if references is None else tuple(
         r.strip() for r in references.split(",") if r.strip() and r.strip() != "none")
-    bundles = analysis_inputs(inputs, data=data, references=refs, stride=stride, progress=True)
+    bundles = analysis_inputs(inputs, data=data, references=refs, stride=stride, progress=True,
+                              layer=layer, layout=layout)
     for b in bundles:
         check_measurable(b, protocol)
         if figures and methods:
@@ -144,13 +155,20 @@ def analyze(
 
         report = build_report(bundles, protocol, status=status)
         progress.update(task, completed=stages_per * len(bundles), info="done")
-    json_path, md_path = write_report(out, report)
-    typer.echo(render_markdown(report))
-    typer.echo(f"wrote {json_path} and {md_path}")
-    if figures:
-        from rsclviz.viz.figures import report_figures
+    from rsclviz.io import staged_outputs
 
-        paths = report_figures(bundles, report, out, methods=methods, task=figure_task, seed=seed,
-                               n_phases=phases)
+    # report and figures are made in a staging directory and moved into --out only when all
+    # of them exist: a failure leaves --out as it was
+    with staged_outputs(out) as stage:
+        write_report(stage, report)
+        paths = []
+        if figures:
+            from rsclviz.viz.figures import report_figures
+
+            paths = report_figures(bundles, report, stage, methods=methods, task=figure_task,
+                                   seed=seed, n_phases=phases)
+    typer.echo(render_markdown(report))
+    typer.echo(f"wrote {out / 'report.json'} and {out / 'report.md'}")
+    if paths:
         typer.echo(f"wrote {len(paths)} figure files in {out}: "
                    + ", ".join(sorted({p.stem for p in paths})))

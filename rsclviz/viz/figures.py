@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rsclviz.errors import RsclvizError
+
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 STYLE = {
@@ -42,6 +44,27 @@ class Panel:
     progress: np.ndarray
     episode: np.ndarray
     scene: np.ndarray | None = None
+
+
+FIGURE_MODULES = {"matplotlib": "matplotlib", "tsne": "openTSNE", "umap": "umap"}
+
+
+def require_figure_dependencies(methods: tuple[str, ...]) -> None:
+    """Import what the figures will need now, so a missing library fails before any work or
+    output (RsclvizError naming the package and --no-figures)."""
+    import importlib
+
+    wanted = ["matplotlib"] + [m for m in methods if m in FIGURE_MODULES]
+    for key in wanted:
+        module = FIGURE_MODULES[key]
+        try:
+            importlib.import_module(module)
+        except ImportError as e:
+            pkg = {"openTSNE": "openTSNE", "umap": "umap-learn"}.get(module, module)
+            what = "figures need" if key == "matplotlib" else f"{key} figures need"
+            raise RsclvizError(f"{what} {pkg}, which cannot be imported here ({e}); install it "
+                               "(pip install " + pkg + ") or pass --no-figures"
+                               + ("" if key == "matplotlib" else " or --projections without it")) from None
 
 
 def _save(fig, path: Path) -> list[Path]:
@@ -210,6 +233,4 @@ def task_rows(bundle, task: str | None) -> np.ndarray:
         return np.flatnonzero(bundle.task == task)
     if task.lstrip("-").isdigit() and np.any(groups == int(task)):
         return np.flatnonzero(groups == int(task))
-    from rsclviz.errors import RsclvizError
-
     raise RsclvizError(f"--figure-task {task!r}: no such task or group in {bundle.source or 'bundle'}")
