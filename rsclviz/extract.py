@@ -416,6 +416,12 @@ def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None 
                            "pre-trained backbone; a LeRobot policy trains its own)")
     if "proprio" in refs and data is None:
         raise RsclvizError("--references proprio needs --data")
+    if any(kinds[p] == "lerobot" for p in ckpts):
+        from rsclviz.lerobot_policy import require_lerobot
+
+        for p in ckpts:
+            if kinds[p] == "lerobot":
+                require_lerobot(p)  # a missing lerobot fails before any work
     ds = open_dataset(data) if data is not None else None
     out: list[Bundle] = []
     if "backbone" in refs:

@@ -114,6 +114,14 @@ def _import_lerobot(where: Path, policy_type: str):
     return PreTrainedConfig, get_policy_class, make_pre_post_processors
 
 
+def require_lerobot(path: str | os.PathLike) -> None:
+    """RsclvizError (one line, what to install) when lerobot cannot be imported for the LeRobot
+    checkpoint at `path`; called before any other work."""
+    p = find_lerobot_checkpoint(path) or Path(path)
+    info = lerobot_config(p) or {}
+    _import_lerobot(p, str(info.get("type", "policy")))
+
+
 @dataclass
 class LeRobotPolicy:
     """A loaded LeRobot policy with its pre-processor, on the CPU, in eval mode."""

@@ -532,7 +532,7 @@ V3_BREAKAGES = {
                "meta/info.json", "total_frames"),
     "rsclviz meta": (lambda r: _json_edit(r / "meta/rsclviz.json",
                                           lambda o: o["episodes"].pop()),
-                     "meta/rsclviz.json", "3 entries for 4 episodes"),
+                     "meta/rsclviz.json", "no entry for episode(s) [3]"),
     "bad json": (lambda r: (r / "meta/info.json").write_text("{"), "meta/info.json", "JSON"),
     "not parquet": (lambda r: (r / DATA).write_bytes(b"nope"), DATA, "parquet"),
 }
@@ -632,3 +632,39 @@ def test_written_dataset_directory_is_not_left_private(tmp_path):
 
     write_dataset(tmp_path / "ds", make_episodes(2), fps=10, progress=False)
     assert stat.S_IMODE(os.stat(tmp_path / "ds").st_mode) == umask_mode(directory=True)
+
+
+def test_episode_meta_is_matched_by_episode_index_not_list_position(tmp_path):
+    """Scene families in meta/rsclviz.json belong to episodes by index: entries reordered (or a
+    superset, as after another tool filtered the episodes) still land on the right episode;
+    older files without episode_index are matched by position."""
+    import json as _json
+
+    from rsclviz.datasets import Episode, open_dataset, write_dataset
+
+    rng = np.random.default_rng(0)
+    eps = [Episode(index=i, task="t", features={"observation.state": rng.normal(size=(3, 2)).astype(np.float32),
+                                                "action": rng.normal(size=(3, 2)).astype(np.float32)},
+                   images={}, meta={"family": i % 2, "family_name": f"fam{i}"}) for i in range(3)]
+    root = tmp_path / "d"
+    write_dataset(root, eps, fps=10, progress=False)
+    path = root / "meta" / "rsclviz.json"
+    stored = _json.loads(path.read_text())
+    assert [m["episode_index"] for m in stored["episodes"]] == [0, 1, 2]
+    ds = open_dataset(root)
+    assert [ds.episode_meta(i)["family_name"] for i in range(3)] == ["fam0", "fam1", "fam2"]
+    assert ds.episode_meta(1) == eps[1].meta  # the written meta, without the key it was matched by
+    stored["episodes"] = stored["episodes"][::-1] + [{"episode_index": 7, "family_name": "gone"}]
+    path.write_text(_json.dumps(stored))
+    assert [open_dataset(root).episode_meta(i)["family_name"] for i in range(3)] == ["fam0", "fam1", "fam2"]
+    stored["episodes"] = [m for m in stored["episodes"] if m["episode_index"] != 1]
+    path.write_text(_json.dumps(stored))
+    with pytest.raises(RsclvizError, match=r"no entry for episode\(s\) \[1\]"):
+        open_dataset(root)
+    stored["episodes"] = [{"family_name": f"old{i}"} for i in range(3)]  # an older file
+    path.write_text(_json.dumps(stored))
+    assert open_dataset(root).episode_meta(2)["family_name"] == "old2"
+    stored["episodes"] = stored["episodes"][:2]
+    path.write_text(_json.dumps(stored))
+    with pytest.raises(RsclvizError, match="2 entries for 3 episodes"):
+        open_dataset(root)

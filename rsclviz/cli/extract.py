@@ -47,8 +47,13 @@ def extract(
     from rsclviz.io import check_output_file
 
     check_output_file(out)
-    if checkpoint_kind(checkpoint) is None:
+    kind = checkpoint_kind(checkpoint)
+    if kind is None:
         raise RsclvizError(f"{checkpoint}: not a checkpoint directory (a bundle file needs no extraction)")
+    if kind == "lerobot":
+        from rsclviz.lerobot_policy import require_lerobot
+
+        require_lerobot(checkpoint)
     if batch_size is not None and batch_size < 1:
         raise RsclvizError(f"--batch-size must be >= 1, got {batch_size}")
     ds = open_dataset(data)

@@ -197,7 +197,9 @@ class _Writer:
             for name, value in to_json(stats).items():
                 row[f"stats/{key}/{name}"] = value
         self.episode_rows.append(row)
-        self.episode_meta.append(ep.meta)
+        # keyed by episode index, so that readers match entries to episodes by index, not by
+        # list position (datasets get filtered and re-indexed by other tools)
+        self.episode_meta.append({**(ep.meta or {}), "episode_index": int(ep.index)})
         self.num_frames += t
 
     def _define_schema(self, ep: Episode) -> None:

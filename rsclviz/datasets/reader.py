@@ -89,13 +89,13 @@ class Dataset:
         self.fps = int(info["fps"]) if float(info["fps"]).is_integer() else float(info["fps"])
         self._layout = layout
         self._episodes: dict[int, EpisodeLoc] = {ep.index: ep for ep in layout.episodes}
-        self._position = {ep.index: n for n, ep in enumerate(layout.episodes)}
         features = info["features"]
         self._camera_keys = {
             (k[len(IMAGE_PREFIX):] if k.startswith(IMAGE_PREFIX) else k): k
             for k, s in features.items() if s["dtype"] in CAMERA_DTYPES}
         self.feature_keys = [k for k, s in features.items() if s["dtype"] not in CAMERA_DTYPES
                              and s["dtype"] != "string" and k not in STANDARD_FEATURES]
+        self._episode_meta: dict[int, dict[str, Any]] = {}
         self.meta: dict[str, Any] = self._load_rsclviz_meta()
         self.modality: dict[str, Any] | None = self._load_modality()
         self._row_groups: dict[Path, np.ndarray] = {}
@@ -150,12 +150,11 @@ class Dataset:
         return list(self._loc(i).tasks)
 
     def episode_meta(self, i: int) -> dict[str, Any]:
-        """The Episode.meta that rsclviz stored for episode i ({} for other datasets)."""
-        metas = self.meta.get("episodes")
+        """The Episode.meta that rsclviz stored for episode i ({} for other datasets).
+
+        Entries are matched by their "episode_index" (older datasets without it: by position)."""
         loc = self._loc(i)
-        if not isinstance(metas, list):
-            return {}
-        return dict(metas[self._position[loc.index]] or {})
+        return dict(self._episode_meta.get(loc.index, {}))
 
     # -- data -------------------------------------------------------------------------------
     def load_episode(self, i: int, images: bool = True, cameras: list[str] | None = None,
@@ -285,11 +284,28 @@ class Dataset:
         meta = read_json(path)
         if not isinstance(meta, dict):
             raise RsclvizError(f"{path}: must be a JSON object")
-        metas = meta.get("episodes")
-        if metas is not None and (not isinstance(metas, list) or len(metas) != self.num_episodes):
-            n = len(metas) if isinstance(metas, list) else type(metas).__name__
-            raise RsclvizError(f"{path}: 'episodes' has {n} entries for {self.num_episodes} episodes")
+        self._episode_meta = self._index_episode_meta(meta.get("episodes"), path)
         return meta
+
+    def _index_episode_meta(self, metas: Any, path: Path) -> dict[int, dict[str, Any]]:
+        """rsclviz.json's per-episode entries by episode index."""
+        if metas is None:
+            return {}
+        if not isinstance(metas, list) or not all(isinstance(m, dict) for m in metas):
+            raise RsclvizError(f"{path}: 'episodes' must be a list of objects")
+        if metas and all(isinstance(m.get("episode_index"), int) for m in metas):
+            by_index = {m["episode_index"]: {k: v for k, v in m.items() if k != "episode_index"}
+                        for m in metas}
+            if len(by_index) != len(metas):
+                raise RsclvizError(f"{path}: 'episodes' repeats an episode_index")
+            missing = [i for i in self._episodes if i not in by_index]
+            if missing:
+                raise RsclvizError(f"{path}: no entry for episode(s) {missing[:5]} of the dataset")
+            return by_index
+        if len(metas) != self.num_episodes:  # older files: matched by position
+            raise RsclvizError(f"{path}: 'episodes' has {len(metas)} entries for "
+                               f"{self.num_episodes} episodes (and no episode_index to match them)")
+        return {ep.index: m for ep, m in zip(self._layout.episodes, metas)}
 
     def _load_modality(self) -> dict[str, Any] | None:
         path = self.root / MODALITY_PATH
