@@ -114,15 +114,16 @@ class _Captured(Exception):
 
 def _batch_size(batch) -> int | None:
     """The number of samples in a batch when it can be read off: a tensor/array's first dim, or
-    the first tensor/array (or list of strings) among a dict's values; None otherwise."""
+    the first dim shared by all tensors/arrays among a dict's values; None otherwise (e.g. an
+    observation dict whose action chunk is longer than its one-frame video)."""
     import torch
 
     if isinstance(batch, (torch.Tensor, np.ndarray)):
         return int(batch.shape[0]) if batch.ndim else None
     if isinstance(batch, dict):
-        for v in batch.values():
-            if isinstance(v, (torch.Tensor, np.ndarray)) and v.ndim:
-                return int(v.shape[0])
+        dims = {int(v.shape[0]) for v in batch.values()
+                if isinstance(v, (torch.Tensor, np.ndarray)) and v.ndim}
+        return dims.pop() if len(dims) == 1 else None
     return None
 
 

@@ -121,3 +121,15 @@ def test_bad_layout_name_and_no_batches():
         capture(pol, "encoder", batches(), run=pol.predict_chunk, layout="time-first")
     with pytest.raises(RsclvizError, match="no batches"):
         capture(pol, "encoder", [], run=pol.predict_chunk)
+
+
+def test_batch_size_is_only_checked_when_the_batch_says_it():
+    """A dict batch whose arrays disagree on their first dim (a GR00T observation: one video
+    frame, a 16-step action chunk) is not checked; one whose arrays agree is."""
+    pol = SeqFirstPolicy()
+    x = batches(n=1)[0]                                 # [2, 5, 3]
+    run = lambda b: pol.predict_chunk(b["x"])           # noqa: E731
+    ok = capture(pol, "encoder", [{"x": x, "chunk": torch.zeros(16, 7)}], run=run)
+    assert ok.shape == (5, 2, 8)                        # not checked: 2 vs 16 samples
+    with pytest.raises(RsclvizError, match="batch dimension is not first"):
+        capture(pol, "encoder", [{"x": x, "state": torch.zeros(2, 4)}], run=run)
