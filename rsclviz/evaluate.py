@@ -285,6 +285,10 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         specs = dataset_episodes(states_from, task, episodes, tuple(families), held_out, seed)
     jobs = [(specs[i:i + batch], size) for i in range(0, len(specs), batch)]
     record = record_rrd is not None
+    if record:
+        from rsclviz.viz import require_rerun
+
+        require_rerun("--record-rrd")  # before any rollout
     results: list[dict[str, Any]] = []
 
     def collect(groups) -> None:

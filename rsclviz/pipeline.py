@@ -263,11 +263,15 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
     report_figures(first, per_seed[cfg.seeds[0]], out, methods=cfg.projections, seed=cfg.seeds[0])
 
     # 7. Rerun recording (the viewer), when available
+    from rsclviz.viz import require_rerun
+
     try:
-        from rsclviz.viz import viewer  # noqa: F401
-    except ImportError:
-        log("[skip] viewer: rsclviz.viz.viewer is not available")
+        require_rerun("viewer.rrd")
+    except RsclvizError as e:
+        log(f"[skip] {e}")
     else:
+        from rsclviz.viz import viewer
+
         rrd = out / "viewer.rrd"
         view = viewer.prepare(first, dataset=ds, report=per_seed[cfg.seeds[0]], seed=cfg.seeds[0])
         viewer.save_recording(view, rrd)

@@ -151,3 +151,28 @@ def test_outputs_that_are_not_regular_files_are_refused(tmp_path, capsys):
                  "--n-boot", "10"]) == 2
     assert "report.json: the output exists and is a directory" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["report.json"]
+
+
+def _run_blocking(module: str, argv: list[str], version: str | None = None):
+    """Run the CLI in a subprocess where `import rerun` fails (version None) or reports `version`."""
+    fake = ("import sys, types; m = types.ModuleType('rerun'); m.__version__ = %r; "
+            "sys.modules['rerun'] = m" % version) if version else f"import sys; sys.modules[{module!r}] = None"
+    code = f"{fake}\nfrom rsclviz.cli import main\nsys.exit(main({argv!r}))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("version, message", [
+    (None, "rsclviz view needs rerun-sdk >= 0.24, which is not installed here: pip install 'rsclviz[viewer]'"),
+    ("0.22.1", "rsclviz view needs rerun-sdk >= 0.24; this environment has 0.22.1"),
+])
+def test_viewer_without_a_usable_rerun_is_a_one_line_error(tmp_path, version, message):
+    rc, bundle = make_bundle(tmp_path)
+    out = tmp_path / "v.rrd"
+    r = _run_blocking("rerun", ["view", str(bundle), "--save", str(out)], version)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
+    assert not out.exists()
+    r = _run_blocking("rerun", ["evaluate", "zero", "--task", "reach", "--episodes", "1",
+                                "--record-rrd", "--out", str(tmp_path / "ev")],
+                      version)
+    assert r.returncode == 2 and "--record-rrd needs rerun-sdk >= 0.24" in r.stderr, r.stderr
+    assert not (tmp_path / "ev").exists()

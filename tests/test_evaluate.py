@@ -107,16 +107,16 @@ def test_cli_zero_policy_writes_eval_json(tmp_path, capsys):
 
 @pytest.mark.filterwarnings("error::DeprecationWarning")
 def test_record_rrd_holds_cameras_states_and_actions(tmp_path):
-    import rerun.chunk as rc
-
+    pytest.importorskip("rerun", reason="the viewer extra (rerun-sdk) is not installed")
     from rsclviz.evaluate import evaluate
+    from rsclviz.viz.rerun_compat import read_recording
 
     res = evaluate("zero", "reach", episodes=2, workers=1, progress=False,
                    record_rrd=tmp_path / "rollouts.rrd", image_size=32)
     assert res["episodes"] == 2 and "trajectory" not in res["per_episode"][0]
     rows: dict = {}
-    for ch in rc.RrdReader(tmp_path / "rollouts.rrd").stream().to_chunks():
-        rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.to_record_batch().num_rows
+    for (entity, _static), batches in read_recording(tmp_path / "rollouts.rrd").items():
+        rows[entity] = rows.get(entity, 0) + sum(rb.num_rows for rb in batches)
     length = res["per_episode"][0]["length"]
     assert rows["/rollouts/ep_000/state/eef_x"] == length + 1  # the initial state, then each step
     assert rows[f"/rollouts/ep_000/action/{FEATURE_NAMES['action'][0]}"] == length

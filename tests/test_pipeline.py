@@ -37,9 +37,13 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     names = [r["name"] for r in rep["representations"]]
     assert names == ["pre-trained backbone", "action prediction only", "RS-CL",
                      "ground-truth proprioceptive state"]
-    for f in ("report.md", "measures.png", "pca_progress.png", "viewer.rrd",
+    import importlib.util
+
+    has_rerun = importlib.util.find_spec("rerun") is not None  # viewer.rrd needs the extra
+    for f in ("report.md", "measures.png", "pca_progress.png") + (("viewer.rrd",) if has_rerun else ()) + (
               "eval/rscl-seed0/eval.json", "eval/action_only-seed0/reach/eval.json"):
         assert (ref / f).exists(), f
+    assert has_rerun or not (ref / "viewer.rrd").exists()
     assert rep["representations"][2]["success"]["episodes"] == 2  # 1 episode x 2 tasks
     assert "Success (%)" in (ref / "report.md").read_text()
     # a second run skips every stage and gives the same report

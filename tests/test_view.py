@@ -1,4 +1,4 @@
-"""The Rerun viewer: the saved .rrd read back with rerun.chunk.RrdReader (entity paths, rows per
+"""The Rerun viewer: the saved .rrd read back (`rerun_compat.read_recording`: entity paths, rows per
 timeline, values), `rerun rrd verify`, several bundles, no dataset, the CLI (modes, errors,
 atomic writes) and --serve."""
 
@@ -7,9 +7,12 @@ from __future__ import annotations
 import io
 import json
 import os
+import queue
+import re
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -23,8 +26,11 @@ from rsclviz.datasets.episode import Episode
 from rsclviz.datasets.lerobot_v3 import write_dataset
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
-from rsclviz.viz import viewer
-from rsclviz.viz.projection import project
+
+pytest.importorskip("rerun", reason="the viewer extra (rerun-sdk) is not installed")
+from rsclviz.viz import viewer  # noqa: E402
+from rsclviz.viz.projection import project  # noqa: E402
+from rsclviz.viz.rerun_compat import read_recording  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("error::DeprecationWarning")
 
@@ -95,16 +101,25 @@ def bundles(dataset_dir, tmp_path_factory):
             _bundle(dataset_dir, d / "beta.npz", 1, slice(0, None, 2)))  # every other sample
 
 
+def _blueprints(path: Path) -> int:
+    """How many blueprint stores the .rrd holds."""
+    try:
+        import rerun.chunk as rc
+    except ImportError:  # rerun-sdk < 0.41: no Python reader of blueprints; ask the CLI
+        r = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "print", str(path)],
+                           capture_output=True, text=True, timeout=120, check=True,
+                           env={**os.environ, "RERUN_ANALYTICS": "off"})
+        # `StoreId(Blueprint, "app", "id")` (0.26), `StoreId { kind: Blueprint, id: "id" }` (0.24)
+        ids = {re.findall(r'"([^"]*)"', body)[-1]
+               for body in re.findall(r"StoreId\s*[({]([^)}]*)[)}]", r.stdout) if "Blueprint" in body}
+        return len(ids)
+    return len(rc.RrdReader(path).blueprints())
+
+
 def _read(path: Path) -> dict:
     """{(entity, static): [record batches]} of the .rrd's recording store."""
-    import rerun.chunk as rc
-
-    reader = rc.RrdReader(path)
-    assert len(reader.blueprints()) == 1  # the layout travels with the file
-    out: dict = {}
-    for ch in reader.stream().to_chunks():
-        out.setdefault((ch.entity_path, ch.is_static), []).append(ch.to_record_batch())
-    return out
+    assert _blueprints(path) == 1  # the layout travels with the file
+    return read_recording(path)
 
 
 def _column(batches, name: str) -> list:
@@ -294,17 +309,24 @@ def _free_port() -> int:
 def test_cli_serve_prints_a_url_that_answers(tmp_path, bundles):
     grpc, web = _free_port(), _free_port()
     viewer.prepare([bundles[0]], n_phases=4)  # phases into the (shared) cache: no JIT in the child
+    err = tmp_path / "stderr.txt"
     proc = subprocess.Popen([sys.executable, "-m", "rsclviz", "view", bundles[0].source, "--serve",
                              "--phases", "4", "--grpc-port", str(grpc), "--web-port", str(web)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdout=subprocess.PIPE, stderr=err.open("w"), text=True,
                             env={**os.environ, "RERUN_ANALYTICS": "off"})
+    lines: queue.Queue = queue.Queue()  # read in a thread: a hung server fails, not hangs, the test
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
     try:
         line = ""
         deadline = time.time() + 120
-        while "open http" not in line and time.time() < deadline:
-            line = proc.stdout.readline()
-            if not line and proc.poll() is not None:
-                pytest.fail(f"view --serve exited: {proc.stderr.read()}")
+        while "open http" not in line:
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                if proc.poll() is not None:
+                    pytest.fail(f"view --serve exited: {err.read_text()}")
+                if time.time() > deadline:
+                    pytest.fail(f"view --serve printed no URL in 120 s: {err.read_text()}")
         url = line.split("open ", 1)[1].strip()
         assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F")
         assert str(grpc) in url

@@ -47,6 +47,9 @@ def view(
 
     if projection not in METHODS:
         raise RsclvizError(f"--projection: unknown {projection!r}; expected one of {', '.join(METHODS)}")
+    from rsclviz.viz import require_rerun
+
+    require_rerun("rsclviz view")
     if spawn:
         from rsclviz.viz.viewer import has_display
 

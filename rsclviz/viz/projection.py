@@ -229,10 +229,13 @@ def _umap(x: np.ndarray, dim: int, seed: int, params: dict[str, Any], root: Path
         import umap  # after NUMBA_CACHE_DIR: numba reads it when umap's functions are compiled
 
     n = x.shape[0]
-    reducer = umap.UMAP(n_components=dim, n_neighbors=min(int(params["n_neighbors"]), n - 1),
-                        min_dist=float(params["min_dist"]), metric=params["metric"],
-                        random_state=seed, n_jobs=1, compatibility_layout=True, init="spectral"
-                        if n > dim + 1 else "random")
+    kw = dict(n_components=dim, n_neighbors=min(int(params["n_neighbors"]), n - 1),
+              min_dist=float(params["min_dist"]), metric=params["metric"], random_state=seed,
+              n_jobs=1, init="spectral" if n > dim + 1 else "random")
+    try:  # umap-learn >= 0.6: keep the 0.5.x nearest-neighbour settings and layout
+        reducer = umap.UMAP(compatibility_layout=True, **kw)
+    except TypeError:  # umap-learn 0.5.x: no such argument (it always lays out that way)
+        reducer = umap.UMAP(**kw)
     return reducer.fit_transform(x)
 
 

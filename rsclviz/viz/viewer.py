@@ -428,7 +428,7 @@ def prepare(bundles: list[Bundle], dataset: Any = None, report: dict | None = No
 def _eye(positions: np.ndarray):
     """An orbit eye framing the cloud: looking at the centre of its robust bounding box (2nd to
     98th percentile per axis) from the PC1/PC2 side, a little above, at a distance that fits it."""
-    import rerun.blueprint as rrb
+    from rsclviz.viz.rerun_compat import eye_controls
 
     p = np.asarray(positions, np.float64)
     lo, hi = np.quantile(p, [0.02, 0.98], axis=0) if len(p) else (np.zeros(3), np.ones(3))
@@ -436,14 +436,15 @@ def _eye(positions: np.ndarray):
     radius = float(np.linalg.norm(hi - lo)) / 2 or 1.0
     direction = np.array([0.3, -1.0, 0.75])
     eye = centre + 1.9 * radius * direction / np.linalg.norm(direction)
-    return rrb.EyeControls3D(kind="Orbital", position=eye.tolist(), look_target=centre.tolist(),
-                             eye_up=[0.0, 0.0, 1.0])
+    return eye_controls(position=eye.tolist(), look_target=centre.tolist(), eye_up=[0.0, 0.0, 1.0])
 
 
 def blueprint(data: ViewData):
     """The layout: tabs per colouring (one 3-D view per bundle side by side), cameras and the
     info text, the state plot (a window of `data.window` samples around the cursor)."""
     import rerun.blueprint as rrb
+
+    from rsclviz.viz.rerun_compat import time_panel
 
     tabs = []
     for c in data.colourings:
@@ -480,7 +481,7 @@ def blueprint(data: ViewData):
                             row_shares=[6.0, 3.0])
     return rrb.Blueprint(body, rrb.BlueprintPanel(state="collapsed"),
                          rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="collapsed", timeline="sample"))
+                         time_panel(state="collapsed", timeline="sample"))
 
 
 # ---- logging ----------------------------------------------------------------------------------
@@ -583,9 +584,11 @@ def serve_recording(data: ViewData, grpc_port: int = 9876, web_port: int = 9090,
 
     import rerun as rr
 
+    from rsclviz.viz.rerun_compat import serve_grpc
+
     rec = _stream()
     try:
-        uri = rec.serve_grpc(grpc_port=grpc_port, default_blueprint=blueprint(data))
+        uri = serve_grpc(rec, grpc_port, blueprint(data))
     except Exception as e:  # e.g. the port is taken
         raise RsclvizError(f"--serve: cannot start the gRPC server on port {grpc_port} ({e})") from None
     log_view(rec, data)
