@@ -9,6 +9,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from rsclviz.errors import RsclvizError
+from rsclviz.model.config import TrainConfig
 from rsclviz.train.augment import cutoff
 from rsclviz.train.rscl import rscl_loss, soft_dtw, soft_dtw_divergence, soft_targets
 from rsclviz.train.schedule import lambda_at, lr_at, warmup_steps
@@ -145,3 +147,22 @@ def test_schedules():
     assert all(a >= b for a, b in zip(lrs, lrs[1:]))
     assert lambda_at(1, total) == pytest.approx(1.0) and lambda_at(total, total) == pytest.approx(0.0, abs=1e-12)
     assert lambda_at(50, total, 0.5, "constant") == 0.5
+
+
+def test_sum_reduction_is_the_papers_equation_b_times_the_mean():
+    """reduction="sum" sums the per-anchor cross-entropies over i (the paper's equation as
+    written); it equals B x the mean and so scales the gradient by B; a bad name is an error."""
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(6, 4, generator=g, requires_grad=True)
+    za = torch.randn(6, 4, generator=g)
+    w = torch.softmax(torch.randn(6, 6, generator=g), dim=1)
+    mean = rscl_loss(z, za, w, 0.2)
+    total = rscl_loss(z, za, w, 0.2, reduction="sum")
+    assert torch.allclose(total, 6 * mean)
+    (gm,) = torch.autograd.grad(mean, z)
+    (gs,) = torch.autograd.grad(rscl_loss(z, za, w, 0.2, reduction="sum"), z)
+    assert torch.allclose(gs, 6 * gm, atol=1e-6)
+    with pytest.raises(RsclvizError, match="reduction must be"):
+        rscl_loss(z, za, w, reduction="median")
+    with pytest.raises(RsclvizError, match="rscl_reduction must be"):
+        TrainConfig.for_size("tiny", rscl_reduction="max")

@@ -131,7 +131,7 @@ def test_feature_cache_hit_stale_corrupt(setup, tmp_path):
     {"soft_target": "none"}, {"soft_target": "next_action"}, {"soft_target": "next_action_seq"},
     {"augmentation": "token"}, {"augmentation": "feature"}, {"augmentation": "span"},
     {"augmentation": "none"}, {"lambda_schedule": "constant", "lambda_init": 0.5},
-    {"tau": 0.1, "beta": 0.5, "projection_dim": 8},
+    {"tau": 0.1, "beta": 0.5, "projection_dim": 8}, {"rscl_reduction": "sum"},
 ])
 def test_ablation_flags_train(setup, flags, tmp_path):
     root, data, bb = setup
@@ -144,6 +144,8 @@ def test_ablation_flags_train(setup, flags, tmp_path):
         assert [r["lambda"] for r in log] == [1.0, 0.5, 0.0]
     if flags.get("soft_target") == "none" or flags.get("augmentation") == "none":
         assert log[0]["rscl"] > 0
+    b = 16 if flags.get("rscl_reduction") == "sum" else 1  # tiny's batch: the summed objective
+    assert all(abs(r["loss"] - (r["fm"] + r["lambda"] * b * r["rscl"])) < 1e-5 for r in log)
     assert json.loads((tmp_path / "run" / "config.json").read_text())["config"] | flags == \
         json.loads((tmp_path / "run" / "config.json").read_text())["config"]
     assert s["first"]["fm"] > 0

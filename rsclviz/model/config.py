@@ -55,6 +55,8 @@ class TrainConfig:
     rscl: bool = True
     tau: float = 0.2
     beta: float = 1.0
+    rscl_reduction: str = "mean"      # mean over anchors i (default) | sum over i as the paper's
+    #                                   equation is written (B times stronger relative to L_FM)
     soft_target: str = "state"        # state | none | next_action | next_action_seq
     dtw_gamma: float = 10.0           # soft-DTW smoothing for soft_target = next_action_seq
     augmentation: str = "view"        # view | token | feature | span | none
@@ -126,6 +128,8 @@ class TrainConfig:
             raise RsclvizError(f"config: {msg}")
         if self.size not in SIZES:
             bad(f"size must be one of {SIZES}, got {self.size!r}")
+        if self.rscl_reduction not in ("mean", "sum"):
+            bad(f"rscl_reduction must be 'mean' or 'sum', got {self.rscl_reduction!r}")
         if self.soft_target not in SOFT_TARGETS:
             bad(f"soft_target must be one of {SOFT_TARGETS}, got {self.soft_target!r}")
         if self.augmentation not in AUGMENTATIONS:

@@ -82,7 +82,19 @@ class Trajectory:
 
 
 def simulate(task: str, seed: int) -> Trajectory:
-    """Run the task's scripted expert from the seed's randomized initial state (no rendering)."""
+    """Run the task's scripted expert from the seed's randomized initial state (no rendering).
+
+    With one BLAS thread, whatever the caller's setting: multi-threaded OpenBLAS (seen with
+    numpy 1.26's) rounds the experts' small IK products differently from one thread, so an
+    episode would otherwise depend on the process it was made in (generator workers run with
+    one thread)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return _simulate(task, seed)
+
+
+def _simulate(task: str, seed: int) -> Trajectory:
     env = TaskEnv(task, seed=seed, render=False)
     pos0 = env.data.site_xpos[env.model.site("tcp").id].copy()
     rot0 = env.data.site_xmat[env.model.site("tcp").id].reshape(3, 3).copy()

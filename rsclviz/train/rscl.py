@@ -5,7 +5,9 @@
 
     logits_ij = cos(z_i, z~_j) / tau
     w_ij      = softmax_j(-dist(q_i, q_j) / beta)
-    L_RSCL    = mean_i sum_j -w_ij log softmax_j(logits_ij)
+    L_RSCL    = mean_i sum_j -w_ij log softmax_j(logits_ij)      (reduction="mean", the default)
+              = sum_i  sum_j ...                               (reduction="sum": the paper's
+                                                                equation as written, B x mean)
 
 Soft targets (`soft_target`): "state" (Euclidean distance of the normalised proprioceptive
 state; the default), "none" (identity targets: plain InfoNCE), "next_action" (Euclidean distance
@@ -21,10 +23,17 @@ import torch.nn.functional as F
 from rsclviz.errors import RsclvizError
 
 
-def rscl_loss(z: torch.Tensor, z_aug: torch.Tensor, w: torch.Tensor, tau: float = 0.2) -> torch.Tensor:
-    """z [B, p] (anchors), z_aug [B, p] (augmented), w [B, B] soft targets -> scalar."""
+def rscl_loss(z: torch.Tensor, z_aug: torch.Tensor, w: torch.Tensor, tau: float = 0.2,
+              reduction: str = "mean") -> torch.Tensor:
+    """z [B, p] (anchors), z_aug [B, p] (augmented), w [B, B] soft targets -> scalar, the
+    per-anchor cross-entropies averaged ("mean") or summed ("sum") over the anchors."""
     logits = F.normalize(z, dim=1) @ F.normalize(z_aug, dim=1).T / tau
-    return -(w * F.log_softmax(logits, dim=1)).sum(dim=1).mean()
+    per_anchor = -(w * F.log_softmax(logits, dim=1)).sum(dim=1)
+    if reduction == "mean":
+        return per_anchor.mean()
+    if reduction == "sum":
+        return per_anchor.sum()
+    raise RsclvizError(f"rscl_loss: reduction must be 'mean' or 'sum', got {reduction!r}")
 
 
 def weights_from_distance(dist: torch.Tensor, beta: float) -> torch.Tensor:

@@ -229,6 +229,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
             loss_bw = dist.world * l_fm_local
             l_rscl = torch.zeros(())
             h_w = None
+            scale = 1.0
             if cfg.rscl:
                 zg, zag = gather_keep_grad(z, dist), gather_keep_grad(z_aug, dist)
                 bg = tdata.batch(rows_g) if dist.enabled else b
@@ -236,9 +237,10 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
                                  next_action=vla.action_norm(bg["next_action"]),
                                  action_seq=vla.action_norm(bg["actions"]), gamma=cfg.dtw_gamma,
                                  batch=cfg.batch_size)
-                l_rscl = rscl_loss(zg, zag, w, cfg.tau)
+                l_rscl = rscl_loss(zg, zag, w, cfg.tau)   # per-anchor mean: logged, vs its floor
                 h_w = float(-(w * torch.log(w.clamp_min(1e-30))).sum(1).mean())   # L_RSCL's floor
-                loss_bw = loss_bw + dist.world * lam * l_rscl
+                scale = float(zg.shape[0]) if cfg.rscl_reduction == "sum" else 1.0
+                loss_bw = loss_bw + dist.world * lam * scale * l_rscl
             lr = lr_at(step, cfg.steps, cfg.lr, cfg.warmup_ratio)
             for grp in opt.param_groups:
                 grp["lr"] = lr
@@ -247,7 +249,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
             opt.step()
             fm = float(all_reduce_sum(l_fm_local.detach(), dist))
             rs = float(l_rscl.detach())
-            rec = {"step": step, "loss": fm + lam * rs, "fm": fm, "rscl": rs if cfg.rscl else None,
+            rec = {"step": step, "loss": fm + lam * scale * rs, "fm": fm, "rscl": rs if cfg.rscl else None,
                    "rscl_floor": h_w, "lambda": lam, "lr": lr,
                    "time_s": round(time.perf_counter() - t0, 4)}
             if first is None:
