@@ -98,6 +98,28 @@ def test_every_family_and_camera_renders_a_real_image():
             assert np.abs(means[a] - means[b]).mean() > 5, f"families {a} and {b} look alike"
 
 
+def test_families_differ_by_more_than_their_variants():
+    """Within the cameras' view a family's variants look alike and the families do not: every
+    pair of variants of one family is closer (mean abs pixel difference over the three views)
+    than any pair of frames from two families."""
+    import itertools
+
+    task = get_task("pick_place")
+    layout = task.sample_layout(np.random.default_rng(0))
+    frames = {}
+    for family in range(len(FAMILIES)):
+        for variant in range(4):
+            v = SceneView("pick_place", layout, family, variant=variant, image_size=32)
+            v.set_state(np.r_[layout["q0"], arm.FINGER_MAX, arm.FINGER_MAX], np.zeros(ENV_STATE_DIM))
+            frames[family, variant] = np.stack(list(v.render().values())).astype(float)
+            v.close()
+    within, between = [], []
+    for a, b in itertools.combinations(frames, 2):
+        (within if a[0] == b[0] else between).append(np.abs(frames[a] - frames[b]).mean())
+    assert max(within) < min(between), (max(within), min(between))
+    assert np.mean(between) > 2 * np.mean(within), (np.mean(within), np.mean(between))
+
+
 # -- scenes never touch physics ----------------------------------------------------------------
 def test_scene_geoms_are_visual_only_and_outside_the_workspace():
     task = get_task("pick_place")
