@@ -65,44 +65,56 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
     want_images = kind == "pixels"
     if want_images and not dataset.cameras:
         raise RsclvizError(f"{dataset.root}: no camera features for the pixels reference")
-    emb, states, episode, frame, labels = [], [], [], [], []
+    acc = SampleRows(dataset)
     for i in track(eps, f"{kind} bundle", enabled=progress):
         rows = np.arange(0, dataset.episode_length(i), stride)
         ep = dataset.load_episode(i, images=want_images, frames=rows)  # images: the strided frames only
-        st = np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows]
         if want_images:
             views = [_downsample(ep.images[c], pixel_size).reshape(len(rows), -1)
                      for c in dataset.cameras]
-            emb.append(np.concatenate(views, axis=1))
+            acc.add(i, rows, ep, np.concatenate(views, axis=1))
         else:
-            emb.append(st)
-        states.append(st)
-        episode.append(np.full(len(rows), i, dtype=np.int64))
-        frame.append(rows.astype(np.int64))
-        labels.append(_bundle_labels(dataset, i, rows, ep.task))
-    if not emb:
-        raise RsclvizError(f"{dataset.root}: no episodes selected")
-    cat = lambda key: np.concatenate([d[key] for d in labels])  # noqa: E731
-    groups = np.unique(cat("group"), return_inverse=True)[1].astype(np.int64)
+            acc.add(i, rows, ep, np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows])
     has_scene = any("family" in dataset.episode_meta(i) or "family_name" in dataset.episode_meta(i)
                     for i in eps)
     name = {"proprio": "ground-truth proprioceptive state",
             "pixels": f"raw pixels ({pixel_size}x{pixel_size} RGB x {len(dataset.cameras)} views)"}[kind]
-    return Bundle(
-        embeddings=np.concatenate(emb), states=np.concatenate(states),
-        episode=np.concatenate(episode), frame=np.concatenate(frame),
-        scene=cat("scene") if has_scene else None, task=cat("task"), group=groups,
-        meta={"name": name, "source": f"reference:{kind}", "dataset": os.fspath(dataset.root),
-              "stride": stride, "pixel_size": pixel_size if want_images else None},
-    )
+    return acc.bundle({"name": name, "source": f"reference:{kind}", "dataset": os.fspath(dataset.root),
+                       "stride": stride, "pixel_size": pixel_size if want_images else None},
+                      scene=has_scene)
 
 
-def _bundle_labels(dataset, i: int, rows: np.ndarray, task: str) -> dict:
-    """Per-sample label arrays of episode i's selected rows (shared by every extraction)."""
-    meta = dataset.episode_meta(i)
-    return {"scene": np.full(len(rows), str(meta.get("family_name", meta.get("family", "unknown")))),
-            "task": np.full(len(rows), task),
-            "group": np.full(len(rows), str(meta.get("task_name", task)))}
+class SampleRows:
+    """The per-episode sample rows of one extraction, assembled into a Bundle (the columns every
+    extraction shares: states, episode, frame, scene, task, group)."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+        self.cols: dict[str, list[np.ndarray]] = {k: [] for k in
+                                                  ("emb", "states", "episode", "frame", "scene", "task", "group")}
+
+    def add(self, i: int, rows: np.ndarray, ep, embeddings: np.ndarray) -> None:
+        """Episode i's samples at frame `rows` (ep: its loaded Episode), embeddings [len(rows), d]."""
+        meta = self.dataset.episode_meta(i)
+        n = len(rows)
+        c = self.cols
+        c["emb"].append(np.asarray(embeddings, dtype=np.float32))
+        c["states"].append(np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows])  # raw states
+        c["episode"].append(np.full(n, i, dtype=np.int64))
+        c["frame"].append(np.asarray(rows, dtype=np.int64))
+        c["scene"].append(np.full(n, str(meta.get("family_name", meta.get("family", "unknown")))))
+        c["task"].append(np.full(n, ep.task))
+        c["group"].append(np.full(n, str(meta.get("task_name", ep.task))))
+
+    def bundle(self, meta: dict, scene: bool = True) -> Bundle:
+        """The Bundle of all added samples; RsclvizError when no episode was added."""
+        if not self.cols["emb"]:
+            raise RsclvizError(f"{self.dataset.root}: no episodes selected")
+        cat = {k: np.concatenate(v) for k, v in self.cols.items()}
+        return Bundle(embeddings=cat["emb"], states=cat["states"], episode=cat["episode"],
+                      frame=cat["frame"], scene=cat["scene"] if scene else None, task=cat["task"],
+                      group=np.unique(cat["group"], return_inverse=True)[1].astype(np.int64),
+                      meta=meta)
 
 
 LAYOUTS = ("batch-first", "sequence-first")
@@ -307,7 +319,7 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     if missing:
         raise RsclvizError(f"{dataset.root}: lacks the camera(s) {missing} the policy was trained on")
     eps = list(dataset.episode_indices if episodes is None else episodes)
-    emb, states, episode, frame, labels = [], [], [], [], []
+    acc = SampleRows(dataset)
     policy.vla.eval()
     with torch.inference_mode():
         for i in track(eps, f"extract {layer}", enabled=progress):
@@ -324,27 +336,15 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
                 e = policy.embed(tokens)
                 x = {"adapter": e["h"], "summary": e["w"], "projector": e["z"]}[layer]
                 chunks.append(_pool(x, pool, e["w"]))
-            emb.append(torch.cat(chunks).float().numpy())
-            states.append(np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows])
-            episode.append(np.full(len(rows), i, dtype=np.int64))
-            frame.append(rows.astype(np.int64))
-            labels.append(_bundle_labels(dataset, i, rows, ep.task))
-    if not emb:
-        raise RsclvizError(f"{dataset.root}: no episodes selected")
+            acc.add(i, rows, ep, torch.cat(chunks).float().numpy())
     run_dir = Path(run)
     weights = run_dir / "model.safetensors" if run_dir.is_dir() else run_dir
     digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16] if weights.is_file() else None
     rscl = bool(getattr(policy.config, "rscl", False))
     name = f"{run_dir.name}: {layer}" if layer != "adapter" else run_dir.name
-    cat = lambda key: np.concatenate([d[key] for d in labels])  # noqa: E731
-    return Bundle(
-        embeddings=np.concatenate(emb), states=np.concatenate(states),
-        episode=np.concatenate(episode), frame=np.concatenate(frame), scene=cat("scene"),
-        task=cat("task"), group=np.unique(cat("group"), return_inverse=True)[1].astype(np.int64),
-        meta={"name": name, "source": "checkpoint", "checkpoint": os.fspath(run),
-              "checkpoint_sha256": digest, "layer": layer, "pooling": pool, "rscl": rscl,
-              "dataset": os.fspath(dataset.root), "stride": stride},
-    )
+    return acc.bundle({"name": name, "source": "checkpoint", "checkpoint": os.fspath(run),
+                       "checkpoint_sha256": digest, "layer": layer, "pooling": pool, "rscl": rscl,
+                       "dataset": os.fspath(dataset.root), "stride": stride})
 
 
 def is_checkpoint(path) -> bool:

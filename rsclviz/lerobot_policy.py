@@ -245,8 +245,7 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
     """
     import torch
 
-    from rsclviz.bundle import Bundle
-    from rsclviz.extract import _bundle_labels, _pool, capture, require_module
+    from rsclviz.extract import SampleRows, _pool, capture, require_module
     from rsclviz.progress import track
 
     if stride < 1:
@@ -295,30 +294,17 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
         b["task"] = [ep.task] * len(hist)
         return lp.preprocessor(b)
 
-    emb, states, episode, frame, labels = [], [], [], [], []
+    acc = SampleRows(dataset)
     for i in track(eps, f"extract {lp.type}", enabled=progress):
         rows, hist, pos, ep = load(i)
         batches = (batch(ep, hist[s:s + batch_size], pos[s:s + batch_size])
                    for s in range(0, len(rows), batch_size))
         x = capture(lp.policy, module_name, batches, run=run, layout=layout,
                     argument=argument or None, stop=True)
-        emb.append(_pool(x, pool).float().numpy())
-        states.append(np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows])
-        episode.append(np.full(len(rows), i, dtype=np.int64))
-        frame.append(rows.astype(np.int64))
-        labels.append(_bundle_labels(dataset, i, rows, ep.task))
-    if not emb:
-        raise RsclvizError(f"{dataset.root}: no episodes selected")
-    # states: the dataset's raw states (only the policy's inputs are normalized)
-    cat = lambda key: np.concatenate([d[key] for d in labels])  # noqa: E731
+        acc.add(i, rows, ep, _pool(x, pool).float().numpy())  # states: raw, not normalized
     digest = hashlib.sha256((lp.path / "model.safetensors").read_bytes()).hexdigest()[:16]
-    name = display_name(path, lp.path)
-    return Bundle(
-        embeddings=np.concatenate(emb), states=np.concatenate(states),
-        episode=np.concatenate(episode), frame=np.concatenate(frame), scene=cat("scene"),
-        task=cat("task"), group=np.unique(cat("group"), return_inverse=True)[1].astype(np.int64),
-        meta={"name": name, "source": "lerobot", "checkpoint": os.fspath(lp.path),
-              "checkpoint_sha256": digest, "policy_type": lp.type, "lerobot_version": lp.version,
-              "layer": layer, "layout": layout, "pooling": pool, "n_obs_steps": n_obs,
-              "dataset": os.fspath(dataset.root), "stride": stride},
-    )
+    return acc.bundle({"name": display_name(path, lp.path), "source": "lerobot",
+                       "checkpoint": os.fspath(lp.path), "checkpoint_sha256": digest,
+                       "policy_type": lp.type, "lerobot_version": lp.version, "layer": layer,
+                       "layout": layout, "pooling": pool, "n_obs_steps": n_obs,
+                       "dataset": os.fspath(dataset.root), "stride": stride})
