@@ -75,13 +75,10 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
             acc.add(i, rows, ep, np.concatenate(views, axis=1))
         else:
             acc.add(i, rows, ep, np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows])
-    has_scene = any("family" in dataset.episode_meta(i) or "family_name" in dataset.episode_meta(i)
-                    for i in eps)
     name = {"proprio": "ground-truth proprioceptive state",
             "pixels": f"raw pixels ({pixel_size}x{pixel_size} RGB x {len(dataset.cameras)} views)"}[kind]
     return acc.bundle({"name": name, "source": f"reference:{kind}", "dataset": os.fspath(dataset.root),
-                       "stride": stride, "pixel_size": pixel_size if want_images else None},
-                      scene=has_scene)
+                       "stride": stride, "pixel_size": pixel_size if want_images else None})
 
 
 class SampleRows:
@@ -106,11 +103,15 @@ class SampleRows:
         c["task"].append(np.full(n, ep.task))
         c["group"].append(np.full(n, str(meta.get("task_name", ep.task))))
 
-    def bundle(self, meta: dict, scene: bool = True) -> Bundle:
-        """The Bundle of all added samples; RsclvizError when no episode was added."""
+    def bundle(self, meta: dict) -> Bundle:
+        """The Bundle of all added samples (scene labels only when the dataset's rsclviz metadata
+        names the episodes' families); RsclvizError when no episode was added."""
         if not self.cols["emb"]:
             raise RsclvizError(f"{self.dataset.root}: no episodes selected")
         cat = {k: np.concatenate(v) for k, v in self.cols.items()}
+        eps = np.unique(cat["episode"])
+        scene = any("family" in self.dataset.episode_meta(int(i))
+                    or "family_name" in self.dataset.episode_meta(int(i)) for i in eps)
         return Bundle(embeddings=cat["emb"], states=cat["states"], episode=cat["episode"],
                       frame=cat["frame"], scene=cat["scene"] if scene else None, task=cat["task"],
                       group=np.unique(cat["group"], return_inverse=True)[1].astype(np.int64),
@@ -120,7 +121,7 @@ class SampleRows:
 LAYOUTS = ("batch-first", "sequence-first")
 
 
-class _Captured(Exception):
+class _Captured(BaseException):  # not Exception: a model's own `except Exception` must not eat it
     """Raised by the hook of `capture(..., stop=True)` to end a forward pass once it has what it needs."""
 
 

@@ -57,26 +57,45 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
 
 @contextmanager
 def staged_outputs(out_dir: str | os.PathLike) -> Iterator[Path]:
-    """Yield an empty staging directory next to `out_dir`; on success every file written into
-    it is moved into `out_dir` (created if needed; existing non-regular targets are refused
-    before anything moves). On any exception nothing reaches `out_dir`."""
+    """Yield an empty staging directory inside `out_dir` (created if needed); on success every
+    file written into it is moved to the same relative path in `out_dir` (renames within one
+    directory tree: one filesystem). Every target is checked before anything moves: an existing
+    target or parent that is not a regular file / directory is refused (RsclvizError). On any
+    exception nothing reaches `out_dir`, and an `out_dir` this call created is removed again."""
     import shutil
 
+    from rsclviz.errors import RsclvizError
+
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".staging", dir=out.parent))
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise RsclvizError(f"{out}: the output directory exists and is not a directory")
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=".rsclviz-staging-", dir=out))
+    except OSError as e:
+        raise RsclvizError(f"{out}: cannot create the output directory ({e.strerror})") from None
     try:
         yield stage
         files = sorted(p for p in stage.rglob("*") if p.is_file())
         for f in files:
-            check_output_file(out / f.relative_to(stage))
-        out.mkdir(parents=True, exist_ok=True)
+            rel = f.relative_to(stage)
+            for parent in list(rel.parents)[:-1]:   # the target's folders inside out
+                q = out / parent
+                if q.is_symlink() or (q.exists() and not q.is_dir()):
+                    raise RsclvizError(f"{q}: exists and is not a directory; refusing to write into it")
+            check_output_file(out / rel)
         for f in files:
             target = out / f.relative_to(stage)
             target.parent.mkdir(parents=True, exist_ok=True)
+            os.chmod(f, umask_mode())
             os.replace(f, target)
-    finally:
+    except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    shutil.rmtree(stage, ignore_errors=True)
 
 
 def load_array_file(path: str | os.PathLike, kind: str, hint: str = ""):

@@ -21,10 +21,10 @@ name, `MODULE:ARG` for an input argument of a module's forward):
 |---|---|---|---|
 | act | `model.encoder` | transformer-encoder output: latent, state, (env state) and camera-feature tokens, which the action decoder cross-attends to | sequence-first [S, B, D] |
 | diffusion | `diffusion.unet:global_cond` | the global conditioning vector the 1-D U-Net is FiLM-conditioned on: n_obs_steps x (state, camera features, env state) | [B, D] |
-| groot | `_groot_model.action_head.vl_self_attention` | GR00T N1.5's adapter output (the DiT cross-attends to it); untested: it needs the base model's hub weights | batch-first [B, N, D] |
 
 pi0, pi05 and SmolVLA have no single conditioning module (the action expert attends to the
-VLM's per-layer keys and values) and their processors need hub tokenizers: give `--layer`.
+VLM's per-layer keys and values) and their processors need hub tokenizers: give `--layer`
+(untested). lerobot's `groot`, `vqbet` and `tdmpc` are refused with the reason (`REFUSED`).
 """
 
 from __future__ import annotations
@@ -60,8 +60,15 @@ DEFAULT_LAYERS = {
                      "ACT transformer-encoder output (latent, state, env-state and camera tokens)"),
     "diffusion": LayerSpec("diffusion.unet:global_cond", "batch-first",
                            "Diffusion Policy global conditioning vector of the U-Net"),
-    "groot": LayerSpec("_groot_model.action_head.vl_self_attention", "batch-first",
-                       "GR00T N1.5 adapter output (vl_self_attention)"),
+}
+
+# Policy types refused with a reason (their inference path is not one rsclviz can reproduce here).
+REFUSED = {
+    "groot": ("lerobot's GR00T wrapper rebuilds its pre-processor from dataset statistics and "
+              "loads the base model's hub weights; use the Isaac-GR00T recipe in the README "
+              "(hook action_head.vl_self_attention with rsclviz.extract.capture)"),
+    "vqbet": "its chunk prediction reads an observation queue rsclviz does not fill",
+    "tdmpc": "its chunk prediction reads an observation queue rsclviz does not fill",
 }
 
 
@@ -94,11 +101,15 @@ def find_lerobot_checkpoint(path: str | os.PathLike) -> Path | None:
 
 
 def display_name(path: str | os.PathLike, pretrained: Path) -> str:
-    """A training output's name for a `.../OUT/checkpoints/last/pretrained_model` path."""
-    p = Path(path)
-    if pretrained == p / PRETRAINED_SUBDIR or pretrained.parts[-3:-2] == ("checkpoints",):
-        return p.name if pretrained != p else pretrained.parents[2].name
-    return p.name
+    """The training output's name for a checkpoint inside `OUT/checkpoints/...`, else the
+    directory's own name."""
+    p = Path(path).absolute()
+    for q in (p, *p.parents):
+        if q.name == "checkpoints" and q.parent != q:
+            return q.parent.name
+    if (p / "checkpoints").is_dir():
+        return p.name
+    return p.name if p.name != "pretrained_model" else p.parent.name
 
 
 def _import_lerobot(where: Path, policy_type: str):
@@ -150,6 +161,9 @@ def load_lerobot_policy(path: str | os.PathLike) -> LeRobotPolicy:
         raise RsclvizError(
             f"{p}: no policy_preprocessor.json: the policy's input normalization is saved there "
             "(lerobot >= 0.4); a checkpoint from an older lerobot is not supported")
+    if ptype in REFUSED:
+        raise RsclvizError(f"{p}: LeRobot {ptype!r} policies are not supported: {REFUSED[ptype]}")
+    _check_processor_files(p)
     PreTrainedConfig, get_policy_class, make_pre_post_processors = _import_lerobot(p, ptype)
     import lerobot
     import torch
@@ -164,7 +178,7 @@ def load_lerobot_policy(path: str | os.PathLike) -> LeRobotPolicy:
             cfg.pretrained_backbone_weights = None
         policy = get_policy_class(cfg.type).from_pretrained(p, config=cfg, local_files_only=True)
         pre, _post = make_pre_post_processors(
-            cfg, pretrained_path=str(p),
+            cfg, pretrained_path=str(p.resolve()),  # absolute: never taken for a hub repo id
             preprocessor_overrides={"device_processor": {"device": "cpu"}})
     except RsclvizError:
         raise
@@ -174,6 +188,20 @@ def load_lerobot_policy(path: str | os.PathLike) -> LeRobotPolicy:
     policy.to(torch.device("cpu"))
     policy.eval()
     return LeRobotPolicy(policy, pre, cfg, p, ptype, getattr(lerobot, "__version__", "?"))
+
+
+def _check_processor_files(p: Path) -> None:
+    """Every state file policy_preprocessor.json names must be in the checkpoint (lerobot would
+    otherwise look for it on the hub)."""
+    try:
+        spec = json.loads((p / "policy_preprocessor.json").read_text())
+    except (OSError, ValueError) as e:
+        raise RsclvizError(f"{p / 'policy_preprocessor.json'}: unreadable ({e})") from None
+    steps = spec.get("steps", []) if isinstance(spec, dict) else []
+    for step in steps:
+        name = step.get("state_file") if isinstance(step, dict) else None
+        if name and not (p / name).is_file():
+            raise RsclvizError(f"{p}: policy_preprocessor.json names {name}, which is missing")
 
 
 def _features(cfg) -> tuple[list[str], str | None, str | None]:
@@ -193,20 +221,28 @@ def _camera_of(dataset, key: str) -> str:
 
 
 def _check_inputs(lp: LeRobotPolicy, dataset) -> tuple[dict[str, str], str | None, str | None]:
+    """The dataset's camera for each image feature the policy reads, and its state keys; every
+    input's shape must be the one the policy was trained on (else a one-line error)."""
     images, state, env = _features(lp.config)
     cams = {key: _camera_of(dataset, key) for key in images}
     for key in (state, env):
-        if key is not None and key not in dataset.feature_keys:
+        if key is None:
+            continue
+        if key not in dataset.feature_keys:
             raise RsclvizError(f"{dataset.root}: the policy reads {key!r}, which the dataset lacks")
+        want = tuple(lp.config.input_features[key].shape)
+        have = tuple(dataset.features[key]["shape"])
+        if want != have:
+            raise RsclvizError(f"{dataset.root}: {key!r} has shape {list(have)}, the policy was "
+                               f"trained on {list(want)}")
     for key, cam in cams.items():
         want = tuple(lp.config.image_features[key].shape)
         h, w = dataset.camera_resolution(cam)
         if want[-2:] != (h, w):
             raise RsclvizError(f"{dataset.root}: camera {key!r} is {h}x{w}, the policy was trained "
                                f"on {want[-2]}x{want[-1]}")
-    if state is None:
-        raise RsclvizError(f"{lp.path}: the policy reads no {STATE_KEY!r}; the bundle's states "
-                           "come from it")
+    if STATE_KEY not in dataset.feature_keys:  # the bundle's states (whatever the policy reads)
+        raise RsclvizError(f"{dataset.root}: no {STATE_KEY!r} feature for the bundle's states")
     return cams, state, env
 
 
@@ -265,6 +301,7 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
     if layout not in ("batch-first", "sequence-first"):
         raise RsclvizError(f"--layout must be batch-first or sequence-first, got {layout!r}")
     module_name, _, argument = layer.partition(":")
+    argument = int(argument) if argument.isdigit() else (argument or None)
     require_module(lp.policy, module_name)
     cams, state_key, env_key = _check_inputs(lp, dataset)
     n_obs = int(getattr(lp.config, "n_obs_steps", 1) or 1)
@@ -280,17 +317,21 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
                                   frames=need)  # decodes only these frames
         return rows, hist, np.searchsorted(need, hist), ep
 
+    # a time axis [B, n_obs, ...] when the policy takes one (Diffusion always: generate_actions
+    # reads n_obs_steps off dim 1), else single observations [B, ...]
+    timed = n_obs > 1 or lp.type == "diffusion"
+
     def batch(ep, hist: np.ndarray, pos: np.ndarray) -> dict:
         """A pre-processed observation batch for the samples whose history rows are `hist`."""
         b = {}
         for k in (state_key, env_key):
             if k:
                 x = np.asarray(ep.features[k], dtype=np.float32)[hist]   # [B, n_obs, d]
-                b[k] = torch.from_numpy(x[:, 0] if n_obs == 1 else x)
+                b[k] = torch.from_numpy(x if timed else x[:, 0])
         for key, cam in cams.items():
             img = np.ascontiguousarray(ep.images[cam][pos])             # [B, n_obs, H, W, 3] uint8
             x = torch.from_numpy(img).permute(0, 1, 4, 2, 3).float() / 255.0
-            b[key] = x[:, 0] if n_obs == 1 else x
+            b[key] = x if timed else x[:, 0]
         b["task"] = [ep.task] * len(hist)
         return lp.preprocessor(b)
 
@@ -299,8 +340,15 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
         rows, hist, pos, ep = load(i)
         batches = (batch(ep, hist[s:s + batch_size], pos[s:s + batch_size])
                    for s in range(0, len(rows), batch_size))
-        x = capture(lp.policy, module_name, batches, run=run, layout=layout,
-                    argument=argument or None, stop=True)
+        try:
+            x = capture(lp.policy, module_name, batches, run=run, layout=layout,
+                        argument=argument, stop=True)
+        except RsclvizError:
+            raise
+        except Exception as e:  # lerobot / torch on inputs it did not expect: one line
+            msg = str(e).splitlines()[0] if str(e) else ""
+            raise RsclvizError(f"{lp.path}: running the {lp.type} policy on episode {i} failed: "
+                               f"{type(e).__name__}: {msg}") from None
         acc.add(i, rows, ep, _pool(x, pool).float().numpy())  # states: raw, not normalized
     digest = hashlib.sha256((lp.path / "model.safetensors").read_bytes()).hexdigest()[:16]
     return acc.bundle({"name": display_name(path, lp.path), "source": "lerobot",

@@ -8,13 +8,15 @@ Run it with the Python of a venv that has lerobot 0.4.x and rsclviz installed si
 
 Steps (each failure exits 1 with a FAIL line):
 1. `rsclviz generate` a small dataset (2 tasks x 2 families, 8 episodes, 96x96, 3 cameras);
-2. `lerobot-train` an ACT (and, unless --act-only, a Diffusion Policy) for a few steps on it;
+2. `lerobot-train` an ACT (and, unless --act-only, a Diffusion Policy with 2 and with 1
+   observation steps) for a few steps on it;
 3. `rsclviz analyze OUT --data DATA` on the training output directory: a complete report
    (the policy's row and the ground-truth state row, finite measures, figures);
 4. `rsclviz extract` on checkpoints/last/pretrained_model equals an independent computation
    with lerobot's API: the pre-processor applied by hand, `policy.model`'s encoder called
-   directly (ACT) or `_prepare_global_conditioning` (Diffusion), mean-pooled per sample;
-   and differs from the same computation without the pre-processor (normalization matters);
+   directly (ACT) or `_prepare_global_conditioning` (Diffusion), mean-pooled per sample, on
+   the first and the last episode; the same with --batch-size 3; and differs from the same
+   computation without the pre-processor (normalization matters);
 5. the one-line errors: a bad --layer (with the closest names), an unloadable LeRobot config
    (no output directory left behind).
 """
@@ -49,7 +51,7 @@ def sh(cmd: list[str], timeout: int = 900, ok: bool = True) -> subprocess.Comple
     return r
 
 
-def train(kind: str, data: Path, out: Path, steps: int) -> None:
+def train(kind: str, data: Path, out: Path, steps: int, extra: list[str]) -> None:
     args = [str(BIN / "lerobot-train"), f"--policy.type={kind}", "--policy.device=cpu",
             "--policy.push_to_hub=false", f"--dataset.root={data}", "--dataset.repo_id=local/rsclviz",
             "--wandb.enable=false", "--num_workers=0", f"--steps={steps}", "--batch_size=4",
@@ -61,7 +63,7 @@ def train(kind: str, data: Path, out: Path, steps: int) -> None:
     else:  # diffusion: small U-Net, 84x84 crops of the 96x96 views
         args += ["--policy.down_dims=[32,64]", "--policy.horizon=16", "--policy.n_action_steps=8",
                  "--policy.num_train_timesteps=20"]
-    sh(args, timeout=1500)
+    sh(args + extra, timeout=1500)
     if not (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file():
         fail(f"lerobot-train wrote no checkpoints/last/pretrained_model in {out}")
 
@@ -138,28 +140,35 @@ def independent_embeddings(ckpt: Path, data: Path, episode: int, rows: np.ndarra
 
 def check_extract(kind: str, out: Path, data: Path, work: Path) -> None:
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
-    bundle = work / f"{kind}.npz"
+    work.mkdir(parents=True, exist_ok=True)
+    bundle, small = work / f"{kind}.npz", work / f"{kind}-b3.npz"
     sh([str(BIN / "rsclviz"), "extract", str(ckpt), "--data", str(data), "--out", str(bundle),
         "--stride", "5"])
-    z = np.load(bundle, allow_pickle=False)
-    sel = np.flatnonzero(z["episode"] == z["episode"][0])[:3]
-    ep, rows = int(z["episode"][sel[0]]), z["frame"][sel]
-    ref = independent_embeddings(ckpt, data, ep, rows)
-    got = z["embeddings"][sel]
-    err = float(np.abs(got - ref).max() / (np.abs(ref).max() + 1e-12))
-    raw = independent_embeddings(ckpt, data, ep, rows, normalize=False)
-    diff = float(np.abs(raw - ref).max() / (np.abs(ref).max() + 1e-12))
-    print(f"  {kind} extract vs lerobot API: rel. max error {err:.2e}; without the "
-          f"pre-processor the embeddings change by {diff:.2f} (relative)")
+    sh([str(BIN / "rsclviz"), "extract", str(ckpt), "--data", str(data), "--out", str(small),
+        "--stride", "5", "--batch-size", "3"])
+    z, z3 = np.load(bundle, allow_pickle=False), np.load(small, allow_pickle=False)
+    if not np.allclose(z["embeddings"], z3["embeddings"], atol=1e-5):
+        fail(f"{kind}: --batch-size 3 gives other embeddings than the default batches")
+    errs, diffs = [], []
+    for ep in (int(z["episode"][0]), int(z["episode"][-1])):  # first episode's first rows, last's last
+        rows_of = np.flatnonzero(z["episode"] == ep)
+        sel = rows_of[:2] if ep == int(z["episode"][0]) else rows_of[-2:]
+        ref = independent_embeddings(ckpt, data, ep, z["frame"][sel])
+        raw = independent_embeddings(ckpt, data, ep, z["frame"][sel], normalize=False)
+        scale = np.abs(ref).max() + 1e-12
+        errs.append(float(np.abs(z["embeddings"][sel] - ref).max() / scale))
+        diffs.append(float(np.abs(raw - ref).max() / scale))
+    err, diff = max(errs), min(diffs)
+    print(f"  {kind} extract vs lerobot API (first and last episode): rel. max error {err:.2e}; "
+          f"without the pre-processor the embeddings change by {diff:.2f} (relative)")
     if err > 1e-4:
         fail(f"{kind}: rsclviz extract differs from lerobot's own computation (rel. {err:.3g})")
     if diff < 1e-3:
         fail(f"{kind}: normalization does not change the embeddings ({diff:.3g}): is the "
              "pre-processor applied?")
     n_eps = len(np.unique(z["episode"]))
-    states = z["states"]
-    if n_eps != 8 or states.shape[1] < 7:
-        fail(f"{kind}: bundle has {n_eps} episodes, states {states.shape}")
+    if n_eps != 8 or z["states"].shape[1] < 7:
+        fail(f"{kind}: bundle has {n_eps} episodes, states {z['states'].shape}")
 
 
 def check_errors(out: Path, data: Path, work: Path) -> None:
@@ -196,16 +205,18 @@ def main() -> None:
     if not (data / "meta" / "info.json").is_file():
         sh([str(BIN / "rsclviz"), "generate", "--out", str(data), "--tasks", "open_door,reach",
             "--families", "0,1", "--episodes", "8", "--no-progress"])
-    for kind in ["act"] + ([] if a.act_only else ["diffusion"]):
-        print(f"[{kind}]", flush=True)
-        out = a.work / f"train-{kind}"
+    runs = [("act", "act", [])] + ([] if a.act_only else [
+        ("diffusion", "diffusion", []), ("diffusion-1obs", "diffusion", ["--policy.n_obs_steps=1"])])
+    for name, kind, extra in runs:
+        print(f"[{name}]", flush=True)
+        out = a.work / f"train-{name}"
         if not (out / "checkpoints" / "last" / "pretrained_model").is_dir():
-            train(kind, data, out, a.steps)
-        rep = a.work / f"report-{kind}"
+            train(kind, data, out, a.steps, extra)
+        rep = a.work / f"report-{name}"
         sh([str(BIN / "rsclviz"), "analyze", str(out), "--data", str(data), "--out", str(rep),
             "--stride", "4", "--n-boot", "50", "--n-perm", "20", "--projections", "pca"])
         check_report(rep, kind)
-        check_extract(kind, out, data, a.work)
+        check_extract(kind, out, data, a.work / name)
     check_errors(a.work / "train-act", data, a.work)
     print("OK: lerobot policies analyzed by rsclviz")
 

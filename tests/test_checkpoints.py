@@ -128,9 +128,8 @@ def test_a_failing_figure_stage_leaves_out_untouched(tmp_path, monkeypatch):
     monkeypatch.setattr(figures, "report_figures", boom)
     assert main(["analyze", str(bundle), "--out", str(out), "--n-perm", "5", "--n-boot", "10",
                  "--projections", "pca"]) == 2
-    assert sorted(p.name for p in out.iterdir()) == ["report.md"]
+    assert sorted(p.name for p in out.iterdir()) == ["report.md"]  # no staging dir left either
     assert (out / "report.md").read_text() == "old"
-    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".staging")]
 
 
 def test_outputs_that_are_not_regular_files_are_refused(tmp_path, capsys):
@@ -176,3 +175,29 @@ def test_viewer_without_a_usable_rerun_is_a_one_line_error(tmp_path, version, me
                       version)
     assert r.returncode == 2 and "--record-rrd needs rerun-sdk >= 0.24" in r.stderr, r.stderr
     assert not (tmp_path / "ev").exists()
+
+
+def test_staged_outputs_move_all_or_nothing(tmp_path):
+    from rsclviz.io import staged_outputs
+
+    out = tmp_path / "out"
+    with staged_outputs(out) as st:
+        (st / "sub").mkdir()
+        (st / "sub" / "f.txt").write_text("f")
+        (st / "a.txt").write_text("a")
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == ["a.txt", "sub", "sub/f.txt"]
+    (out / "sub" / "f.txt").write_text("old")
+    (out / "b").write_text("a file where a folder would go")
+    with pytest.raises(RsclvizError, match="exists and is not a directory"):
+        with staged_outputs(out) as st:
+            (st / "a.txt").write_text("new")
+            (st / "b").mkdir()
+            (st / "b" / "x.txt").write_text("x")
+    assert (out / "a.txt").read_text() == "a" and (out / "sub" / "f.txt").read_text() == "old"
+    assert sorted(p.name for p in out.iterdir()) == ["a.txt", "b", "sub"]  # nothing moved, no stage
+    fresh = tmp_path / "fresh"
+    with pytest.raises(ValueError):
+        with staged_outputs(fresh) as st:
+            (st / "a.txt").write_text("a")
+            raise ValueError("the work failed")
+    assert not fresh.exists()  # the directory it created is gone again
