@@ -248,6 +248,8 @@ def _check_inputs(lp: LeRobotPolicy, dataset) -> tuple[dict[str, str], str | Non
 
 def _runner(lp: LeRobotPolicy):
     """How a pre-processed batch is run: the policy's own chunk prediction, per sample."""
+    import torch
+
     pol = lp.policy
     if lp.type == "diffusion":
         # predict_action_chunk reads its observation queue; generate_actions is what it calls,
@@ -256,7 +258,7 @@ def _runner(lp: LeRobotPolicy):
             b = dict(batch)
             keys = list(pol.config.image_features)
             if keys:
-                b[IMAGES_KEY] = __import__("torch").stack([b[k] for k in keys], dim=-4)
+                b[IMAGES_KEY] = torch.stack([b[k] for k in keys], dim=-4)
             return pol.diffusion.generate_actions(b)
         return run
 
