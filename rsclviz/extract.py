@@ -87,12 +87,14 @@ class SampleRows:
 
     def __init__(self, dataset):
         self.dataset = dataset
+        self.has_family = False  # any episode's rsclviz metadata names its scene family
         self.cols: dict[str, list[np.ndarray]] = {k: [] for k in
                                                   ("emb", "states", "episode", "frame", "scene", "task", "group")}
 
     def add(self, i: int, rows: np.ndarray, ep, embeddings: np.ndarray) -> None:
         """Episode i's samples at frame `rows` (ep: its loaded Episode), embeddings [len(rows), d]."""
         meta = self.dataset.episode_meta(i)
+        self.has_family |= "family" in meta or "family_name" in meta
         n = len(rows)
         c = self.cols
         c["emb"].append(np.asarray(embeddings, dtype=np.float32))
@@ -109,11 +111,8 @@ class SampleRows:
         if not self.cols["emb"]:
             raise RsclvizError(f"{self.dataset.root}: no episodes selected")
         cat = {k: np.concatenate(v) for k, v in self.cols.items()}
-        eps = np.unique(cat["episode"])
-        scene = any("family" in self.dataset.episode_meta(int(i))
-                    or "family_name" in self.dataset.episode_meta(int(i)) for i in eps)
         return Bundle(embeddings=cat["emb"], states=cat["states"], episode=cat["episode"],
-                      frame=cat["frame"], scene=cat["scene"] if scene else None, task=cat["task"],
+                      frame=cat["frame"], scene=cat["scene"] if self.has_family else None, task=cat["task"],
                       group=np.unique(cat["group"], return_inverse=True)[1].astype(np.int64),
                       meta=meta)
 
@@ -140,15 +139,17 @@ def _batch_size(batch) -> int | None:
     return None
 
 
-def require_module(module, layer_name: str) -> None:
-    """RsclvizError naming the closest submodule names when `layer_name` is not one of them."""
+def require_module(module, layer_name: str):
+    """The submodule `layer_name` of `module`; RsclvizError naming the closest submodule names
+    when there is none."""
     import difflib
 
-    names = [n for n, _ in module.named_modules() if n]
-    if layer_name not in names:
-        close = difflib.get_close_matches(layer_name, names, n=5, cutoff=0.4)
+    names = dict(module.named_modules())
+    if not layer_name or layer_name not in names:
+        close = difflib.get_close_matches(layer_name, [n for n in names if n], n=5, cutoff=0.4)
         hint = f"; close matches: {', '.join(close)}" if close else ""
         raise RsclvizError(f"no module named {layer_name!r} in {type(module).__name__}{hint}")
+    return names[layer_name]
 
 
 def capture(module, layer_name: str, batches, run=None, layout="batch-first", argument=None,
@@ -174,8 +175,7 @@ def capture(module, layer_name: str, batches, run=None, layout="batch-first", ar
     """
     import torch
 
-    names = dict(module.named_modules())
-    require_module(module, layer_name)
+    target = require_module(module, layer_name)
     if not callable(layout) and layout not in LAYOUTS:
         raise RsclvizError(f"layout must be one of {LAYOUTS} or a callable, got {layout!r}")
     outputs = []
@@ -223,7 +223,6 @@ def capture(module, layer_name: str, batches, run=None, layout="batch-first", ar
             raise RsclvizError(f"{layer_name!r} was called without the keyword argument "
                                f"{argument!r} (got {sorted(kwargs)})")
 
-    target = names[layer_name]
     handle = (target.register_forward_hook(output_hook) if argument is None
               else target.register_forward_pre_hook(input_hook, with_kwargs=True))
     was_training = module.training
@@ -346,15 +345,6 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     return acc.bundle({"name": name, "source": "checkpoint", "checkpoint": os.fspath(run),
                        "checkpoint_sha256": digest, "layer": layer, "pooling": pool, "rscl": rscl,
                        "dataset": os.fspath(dataset.root), "stride": stride})
-
-
-def is_checkpoint(path) -> bool:
-    """A directory of a supported checkpoint kind (rsclviz or LeRobot); see rsclviz.checkpoints.
-
-    An unsupported directory raises RsclvizError; a file (a bundle) is not a checkpoint."""
-    from rsclviz.checkpoints import checkpoint_kind
-
-    return checkpoint_kind(path) is not None
 
 
 def extract_checkpoint(path, dataset, layer: str | None = None, layout: str | None = None,
