@@ -1,138 +1,198 @@
-"""Do the representations see the objects the policy must reach? A linear probe of each task
-object's position (reach target, pick-place cube and target, door cabinet) from the
-representations of a pipeline run: ridge regression on standardised features, evaluated on
-held-out episodes (5-fold GroupKFold over episodes, ridge strength chosen by an inner GroupKFold
-on the training folds only). Reported: RMSE in cm, next to the RMSE of predicting the training
-folds' mean position (the "no information" baseline).
+"""Do the representations see the objects the policy must reach? A linear read-out of each task
+object's position (reach target, pick-place cube and target, door handle) from frozen tokens, on
+episodes of the dataset, which neither the backbone nor the read-out saw.
 
-Two views of each learned representation:
-- "all tokens": the N token vectors the action decoder cross-attends to, concatenated (the
-  backbone's tokens; the adapter output h of each model), every 16th frame;
-- "pooled": the bundle the report analyses (tokens averaged: where an object is, is averaged away).
-The state row knows an object only through the arm's motion toward it.
+Protocol: the read-out (ridge on standardised features, strength chosen by GroupKFold over
+rollouts) is fit on annotated frames of fresh expert rollouts (`rsclviz.sim.annotated`, a seed
+of their own: not the backbone's pre-training renders), in the dataset's cameras, tasks and
+scene families, and evaluated on every `--stride`-th frame of the dataset's episodes against the
+objects' current positions (the cube's from `observation.environment_state`, the handle's from
+the door angle). Reported: RMSE in cm, next to the RMSE of predicting the fit set's mean
+position (the "no information" baseline). Fitting on the dataset's own episodes instead (grouped
+cross-validation) needs many distinct object positions per fold: with the quick preset's 8
+episodes per task the probe could only learn 6-7 positions and did no better than the mean,
+whatever the features.
 
-Not a paper table: it explains the closed-loop results. A representation whose probe error is
-close to the baseline carries (linearly) no information about where the object is, and a
-policy conditioned on it can at best memorise its demonstrations.
+Rows: the backbone's tokens (what the action decoder cross-attends to, text and position code
+included), each pipeline model's adapter output h on those tokens, and, for a grounding
+backbone, its own pre-training head (no fitting at all).
 
-Usage: python analyses/object_probe.py [--run runs/quick] [--out analyses/out] [--seed 0]
+Usage:
+    python analyses/object_probe.py --run runs/quick [--seed 0]        # a pipeline's backbone and models
+    python analyses/object_probe.py --backbone BB --data DATA           # one backbone on one dataset
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 from common import parser, write_markdown
 
 ALPHAS = np.logspace(-1, 5, 7)
-STRIDE = 16
-OBJECTS = {  # task -> (layout key, coordinates) per object
-    "reach": (("target", 3),),
-    "pick_place": (("cube_xy", 2), ("target_xy", 2)),
-    "open_door": (("cabinet", 2),),
-}
 
 
-def position(layout: dict, key: str, n: int) -> np.ndarray:
-    """One object's position [n] (m) from an episode's layout."""
-    v = [layout["cabinet_x"], layout["cabinet_y"]] if key == "cabinet" else layout[key]
-    return np.asarray(v[:n], float)
-
-
-def probe_rmse(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 5) -> tuple[float, float]:
-    """(probe RMSE, mean-baseline RMSE) in the units of y [N, c]; episode-grouped nested CV."""
+def readout_rmse(x_fit: np.ndarray, y_fit: np.ndarray, groups: np.ndarray, x_eval: np.ndarray,
+                 y_eval: np.ndarray) -> tuple[float, float]:
+    """(read-out RMSE, fit-mean RMSE) on the evaluation rows, in the units of y [N, c]: ridge fit on
+    (x_fit, y_fit), its strength chosen by GroupKFold over `groups` of the fit rows only."""
     from sklearn.linear_model import Ridge
     from sklearn.model_selection import GridSearchCV, GroupKFold
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    pred, base = np.empty_like(y), np.empty_like(y)
-    for tr, te in GroupKFold(folds).split(x, y, groups):
-        search = GridSearchCV(make_pipeline(StandardScaler(), Ridge()), {"ridge__alpha": ALPHAS},
-                              cv=GroupKFold(folds - 1), scoring="neg_mean_squared_error")
-        search.fit(x[tr], y[tr], groups=groups[tr])
-        pred[te] = search.predict(x[te])
-        base[te] = y[tr].mean(0)
+    search = GridSearchCV(make_pipeline(StandardScaler(), Ridge()), {"ridge__alpha": ALPHAS},
+                          cv=GroupKFold(min(5, len(np.unique(groups)))), scoring="neg_mean_squared_error")
+    search.fit(x_fit, y_fit, groups=groups)
     rms = lambda e: float(np.sqrt((e ** 2).sum(1).mean()))  # noqa: E731
-    return rms(pred - y), rms(base - y)
+    return rms(search.predict(x_eval) - y_eval), rms(y_fit.mean(0) - y_eval)
 
 
-def token_features(run, seed: int, ds) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{name: (features [M, N*d], episode [M])} of every STRIDE-th frame: backbone tokens and
-    each model's adapter output h, from the pipeline's feature cache."""
+def backbone_tokens(bb, images: np.ndarray, texts: list[str], batch: int = 128) -> np.ndarray:
+    """images uint8 [M, V, H, W, 3] -> the backbone's tokens float32 [M, N, d]."""
     import torch
 
-    from rsclviz.train.cache import FeatureCache
-    from rsclviz.train.checkpoint import load_policy
-    from rsclviz.train.data import TrainData
+    with torch.inference_mode():
+        return torch.cat([bb.encode(images[s:s + batch], texts[s:s + batch]).tokens
+                          for s in range(0, len(images), batch)]).numpy()
 
-    out = {}
-    read: dict[str, tuple[torch.Tensor, np.ndarray]] = {}  # backbone fingerprint -> (tokens, episode)
-    for name, key in (("action prediction only", "action_only"), ("RS-CL", "rscl")):
-        pol = load_policy(run / "runs" / f"{key}-seed{seed}")
-        if pol.backbone.fingerprint not in read:  # the pipeline's models share one backbone
-            cache = FeatureCache.open_or_build(ds, pol.backbone, run / "cache")
-            data = TrainData.from_cache(ds, cache, pol.config.horizon)
-            rows = np.flatnonzero(data.frame % STRIDE == 0)
-            read[pol.backbone.fingerprint] = (data.tokens_fn(rows), data.episode[rows])
-        tokens, episode = read[pol.backbone.fingerprint]
-        with torch.inference_mode():
-            h = torch.cat([pol.vla.embed(tokens[s:s + 256])["h"] for s in range(0, len(tokens), 256)])
-        out.setdefault("pre-trained backbone", (tokens.flatten(1).numpy(), episode))
-        out[name] = (h.flatten(1).numpy(), episode)
-    return out
+
+def episode_frames(ds, cameras, stride: int):
+    """Every `stride`-th frame of the dataset's episodes whose task has annotated objects:
+    (images [M, V, H, W, 3], texts, labels [M, L], mask [M, L], episode [M])."""
+    from rsclviz.sim.annotated import TASKS, object_labels
+
+    ims, texts, ys, ms, eps = [], [], [], [], []
+    for i in ds.episode_indices:
+        meta = ds.episode_meta(i)
+        if meta.get("task_name") not in TASKS:
+            continue
+        e = ds.load_episode(i, images=True, cameras=cameras)
+        rows = np.arange(0, ds.episode_length(i), stride)
+        y, m = object_labels(meta["task_name"], meta["layout"], e.features["observation.environment_state"][rows])
+        ims.append(np.stack([e.images[c][rows] for c in cameras], 1))
+        texts += [meta.get("instruction", e.task)] * len(rows)
+        ys.append(y)
+        ms.append(np.broadcast_to(m, y.shape))
+        eps.append(np.full(len(rows), i))
+    return np.concatenate(ims), texts, np.concatenate(ys), np.concatenate(ms), np.concatenate(eps)
+
+
+def fit_frames(ds, cameras, rollouts: int, seed: int):
+    """Annotated frames of `rollouts` fresh rollouts in the dataset's tasks and families."""
+    from rsclviz.sim.annotated import annotated_frames
+    from rsclviz.sim.tasks import get_task
+    from rsclviz.train.pretrain import _dataset_scenes
+
+    tasks, fams = _dataset_scenes(ds)
+    size = int(ds.camera_resolution(cameras[0])[0])
+    fr = annotated_frames(rollouts, cameras=cameras, image_size=size, tasks=tasks, families=fams, seed=seed)
+    task_of = np.array([tasks[k % len(tasks)] for k in range(rollouts)])[fr.episode]
+    return fr, [get_task(t).instruction for t in task_of]
+
+
+def probe_table(reps_fit: dict, reps_eval: dict, fit, ev, heads: dict) -> tuple[list[str], list[list[str]]]:
+    """Markdown header and rows: per object, read-out RMSE (mean-baseline RMSE) in cm."""
+    from rsclviz.sim.annotated import label_slices
+
+    (y_f, m_f, g_f), (y_e, m_e) = fit, ev
+    header = ["Representation"] + [f"{name}: read-out (mean) cm" for name in label_slices()]
+    rows = []
+    for name in reps_fit:
+        cells = [name]
+        for obj, sl in label_slices().items():
+            rf, re = m_f[:, sl.start] > 0, m_e[:, sl.start] > 0
+            if rf.sum() < 10 or re.sum() == 0:
+                cells.append("n/a")
+                continue
+            err, base = readout_rmse(reps_fit[name][rf], y_f[rf][:, sl], g_f[rf], reps_eval[name][re], y_e[re][:, sl])
+            cells.append(f"{100 * err:.1f} ({100 * base:.1f})")
+        rows.append(cells)
+    for name, pred in heads.items():
+        cells = [name]
+        for obj, sl in label_slices().items():
+            re = m_e[:, sl.start] > 0
+            rf = m_f[:, sl.start] > 0
+            if re.sum() == 0:
+                cells.append("n/a")
+                continue
+            err = np.sqrt(((pred[re][:, sl] - y_e[re][:, sl]) ** 2).sum(1).mean())
+            base = np.sqrt(((y_f[rf][:, sl].mean(0) - y_e[re][:, sl]) ** 2).sum(1).mean())
+            cells.append(f"{100 * err:.1f} ({100 * base:.1f})")
+        rows.append(cells)
+    return header, rows
+
+
+def head_predictions(bb_dir: Path, bb, images: np.ndarray) -> np.ndarray | None:
+    """A grounding backbone's own head on the frames' image tokens -> positions [M, L] (None if it has none)."""
+    import torch
+
+    from rsclviz.model.backbone import preprocess
+    from rsclviz.train.pretrain import HEAD, image_features, load_head
+
+    if not (bb_dir / HEAD).is_file():
+        return None
+    head, mean, scale = load_head(bb_dir / HEAD)
+    out = []
+    with torch.inference_mode():
+        for s in range(0, len(images), 128):
+            x = torch.from_numpy(images[s:s + 128])
+            b, v = x.shape[:2]
+            x = preprocess(x.flatten(0, 1), bb.cfg.image_size).reshape(b, v, 3, bb.cfg.image_size, bb.cfg.image_size)
+            out.append(head(image_features(bb, x)) * scale + mean)
+    return torch.cat(out).numpy()
 
 
 def main() -> None:
     import warnings
 
-    from rsclviz.bundle import Bundle
+    import torch
+
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.io import write_json
+    from rsclviz.model.backbone import load_backbone
 
     ap = parser(__doc__)
-    ap.add_argument("--seed", type=int, default=0, help="training seed of the models")
+    ap.add_argument("--seed", type=int, default=0, help="training seed of the pipeline's models")
+    ap.add_argument("--backbone", type=Path, help="probe this backbone on --data instead of a pipeline run")
+    ap.add_argument("--data", type=Path, help="dataset for --backbone")
+    ap.add_argument("--rollouts", type=int, default=240, help="annotated rollouts the read-out is fit on")
+    ap.add_argument("--stride", type=int, default=4, help="every STRIDE-th frame of the dataset's episodes")
+    ap.add_argument("--name", default="object_probe", help="output file stem")
     args = ap.parse_args()
-    files = {"pre-trained backbone": f"backbone-seed{args.seed}.npz",
-             "action prediction only": f"action_only-seed{args.seed}.npz",
-             "RS-CL": f"rscl-seed{args.seed}.npz", "ground-truth proprioceptive state": "proprio.npz"}
-    paths = {name: args.run / "bundles" / f for name, f in files.items()}
-    missing = [str(p) for p in paths.values() if not p.is_file()]
-    if missing:
-        raise SystemExit(f"{missing[0]}: not found; run `rsclviz pipeline --out {args.run}` first")
-    ds = open_dataset(args.run / "data")
-    metas = {i: ds.episode_meta(i) for i in ds.episode_indices}
-    reps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for name, (x, ep) in token_features(args.run, args.seed, ds).items():
-        reps[f"{name}, all tokens"] = (x, ep)
-    for name, p in paths.items():
-        b = Bundle.load(p)
-        reps[name if name.startswith("ground") else f"{name}, pooled"] = (b.embeddings, b.episode)
-
+    torch.set_num_threads(2)
     warnings.filterwarnings("ignore", module="sklearn")  # ill-conditioned folds at small alphas
-    header = ["Representation"]
-    cells = {name: [name] for name in reps}
-    for task, objects in OBJECTS.items():
-        for key, n in objects:
-            header.append(f"{task} {key.replace('_xy', '')}: probe (mean) cm")
-            for name, (x, ep) in reps.items():
-                rows = np.flatnonzero([metas[int(e)].get("task_name") == task for e in ep])
-                if len(np.unique(ep[rows])) < 10:
-                    cells[name].append("n/a")
-                    continue
-                y = np.stack([position(metas[int(e)]["layout"], key, n) for e in ep[rows]])
-                err, base = probe_rmse(x[rows].astype(np.float64), y, ep[rows])
-                cells[name].append(f"{100 * err:.1f} ({100 * base:.1f})")
-    notes = ["RMSE of a ridge probe on held-out episodes (5-fold GroupKFold over episodes, ridge strength "
-             "by an inner GroupKFold), in brackets the RMSE of predicting the training folds' mean on the "
-             "same rows and folds",
-             f"measured on {args.run} (models of training seed {args.seed}; all tokens every {STRIDE}th frame, "
-             "pooled bundles at the pipeline's stride)",
-             "the models were trained on every episode's actions, so the held-out episodes are held out "
-             "from the probe, not from the representation: this can only flatter the learned rows"]
-    write_markdown(args.out / "object_probe.md", "Object-position probe (RMSE, cm)", header,
-                   [cells[name] for name in reps], notes)
-    write_json(args.out / "object_probe.json", {"header": header, "rows": [cells[n] for n in reps],
-                                                "notes": notes})
+    bb_dir = args.backbone or args.run / "backbone"
+    ds = open_dataset(args.data or args.run / "data")
+    bb = load_backbone(bb_dir)
+    fr, fit_texts = fit_frames(ds, bb.cameras, args.rollouts, seed=10_000 + bb.cfg.seed)
+    ims, texts, y_e, m_e, ep = episode_frames(ds, bb.cameras, args.stride)
+    tok_f, tok_e = backbone_tokens(bb, fr.images, fit_texts), backbone_tokens(bb, ims, texts)
+    reps_fit = {"pre-trained backbone, all tokens": tok_f.reshape(len(tok_f), -1)}
+    reps_eval = {"pre-trained backbone, all tokens": tok_e.reshape(len(tok_e), -1)}
+    if args.backbone is None:
+        from rsclviz.train.checkpoint import load_policy
+
+        for name, key in (("action prediction only", "action_only"), ("RS-CL", "rscl")):
+            pol = load_policy(args.run / "runs" / f"{key}-seed{args.seed}")
+            with torch.inference_mode():
+                h = lambda t: torch.cat([pol.vla.embed(torch.from_numpy(t[s:s + 256]))["h"]  # noqa: E731
+                                         for s in range(0, len(t), 256)]).flatten(1).numpy()
+                reps_fit[f"{name}, adapter output h"], reps_eval[f"{name}, adapter output h"] = h(tok_f), h(tok_e)
+    heads = {}
+    pred = head_predictions(Path(bb_dir), bb, ims)
+    if pred is not None:
+        heads["grounding head (no fitting)"] = pred
+    header, rows = probe_table({k: v.astype(np.float64) for k, v in reps_fit.items()},
+                               {k: v.astype(np.float64) for k, v in reps_eval.items()},
+                               (fr.labels, fr.mask, fr.episode), (y_e, m_e), heads)
+    notes = [f"read-out fit on {len(fr)} annotated frames of {args.rollouts} fresh rollouts (seed "
+             f"{10_000 + bb.cfg.seed}), evaluated on {len(y_e)} frames (every {args.stride}th) of "
+             f"{len(np.unique(ep))} dataset episodes; in brackets: predicting the fit set's mean",
+             f"backbone {bb_dir} (objective {getattr(bb.cfg, 'objective', 'simclr')}), dataset {ds.root}",
+             "cube: its current position (it moves once grasped); handle: swings with the door"]
+    write_markdown(args.out / f"{args.name}.md", "Object-position read-out (RMSE, cm)", header, rows, notes)
+    write_json(args.out / f"{args.name}.json", {"header": header, "rows": rows, "notes": notes})
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from rsclviz.model.backbone import pretrain_backbone
+    from rsclviz.train.pretrain import pretrain_backbone
     from rsclviz.model.config import TrainConfig
     from rsclviz.train.trainer import train
 

@@ -37,6 +37,7 @@ class PipelineConfig:
     size: str = "small"              # model and backbone size ("tiny" for tests)
     steps: int | None = None         # training steps (default: the trainer's for `size`)
     pretrain_steps: int | None = None
+    backbone_objective: str = "simclr"   # "simclr" or "grounding" (rsclviz.train.pretrain)
     stride: int | None = None        # extraction stride (default: 4 for quick, 16 for paper)
     episodes: int | None = None      # generator override (default: the preset's)
     tasks: str | None = None
@@ -49,6 +50,8 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise RsclvizError(f"--preset must be one of {PRESETS}, got {self.preset!r}")
+        if self.backbone_objective not in ("simclr", "grounding"):
+            raise RsclvizError(f"backbone_objective must be simclr or grounding, got {self.backbone_objective!r}")
         if not self.seeds:
             raise RsclvizError("--seeds: give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
@@ -112,7 +115,7 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
     """Run (or resume) the pipeline into `out`; returns the final report dict."""
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.extract import checkpoint_bundle, reference_bundle
-    from rsclviz.model.backbone import pretrain_backbone
+    from rsclviz.train.pretrain import pretrain_backbone
     from rsclviz.model.config import TrainConfig
     from rsclviz.report import Protocol, build_report, write_report
     from rsclviz.sim.generate import generate
@@ -151,14 +154,15 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
     # the effective settings, so a changed default re-runs the stage instead of reusing it
     bb_inputs = {"data": gen_inputs, "size": cfg.size,
                  "config": asdict(BackboneConfig.for_size(
-                     cfg.size, **({"steps": cfg.pretrain_steps} if cfg.pretrain_steps else {})))}
+                     cfg.size, objective=cfg.backbone_objective,
+                     **({"steps": cfg.pretrain_steps} if cfg.pretrain_steps else {})))}
 
     def stage_backbone():
         import shutil
         if backbone.exists():
             shutil.rmtree(backbone)
         return pretrain_backbone(data, backbone, size=cfg.size, steps=cfg.pretrain_steps,
-                                 progress=progress)
+                                 progress=progress, objective=cfg.backbone_objective, workers=workers)
 
     stages.run("backbone", bb_inputs, [backbone], stage_backbone)
 

@@ -150,7 +150,7 @@ def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_polic
     Fisher p < 0.05 against 0/24 if the rollouts were independent (they share 8 initial states)."""
     from scipy.stats import fisher_exact
 
-    from rsclviz.model.backbone import pretrain_backbone
+    from rsclviz.train.pretrain import pretrain_backbone
     from rsclviz.model.config import TrainConfig
     from rsclviz.sim.generate import generate
     from rsclviz.sim.plan import make_args

@@ -77,7 +77,7 @@ def test_backbone_save_load_roundtrip_and_corruption(tmp_path):
 
 def test_pretraining_frames_are_strided_to_fit_the_memory_budget(tmp_path):
     from rsclviz.datasets.reader import open_dataset
-    from rsclviz.model.backbone import _load_frames, pretrain_backbone
+    from rsclviz.train.pretrain import _load_frames, pretrain_backbone
     from test_train_fixtures import make_dataset
 
     data = make_dataset(tmp_path / "data", episodes=2, length=40, size=32)  # 2 cameras, 32x32

@@ -55,7 +55,8 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     root = Path(__file__).resolve().parent.parent
     for script, extra in (("knn_phase_table.py", []), ("representation_table.py", []),
                           ("cknna_figure.py", []), ("tsne_figure.py", ["--method", "pca"]),
-                          ("ablation_augmentation.py", ["--steps", "2"]), ("object_probe.py", [])):
+                          ("ablation_augmentation.py", ["--steps", "2"]),
+                          ("object_probe.py", ["--rollouts", "6", "--stride", "8"])):
         r = subprocess.run([sys.executable, str(root / "analyses" / script), "--run", str(ref),
                             "--out", str(tmp_path / "analyses"), *extra],
                            capture_output=True, text=True, env=env, timeout=300)
@@ -65,7 +66,8 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     assert (tmp_path / "analyses" / "ablation_augmentation.md").read_text().count("cutoff") >= 4
     assert (tmp_path / "analyses" / "tsne" / "pca_progress.png").exists()
     probe = json.loads((tmp_path / "analyses" / "object_probe.json").read_text())
-    assert probe["rows"][0][0] == "pre-trained backbone, all tokens" and len(probe["rows"]) == 7
+    assert [r[0] for r in probe["rows"]] == ["pre-trained backbone, all tokens",
+                                             "action prediction only, adapter output h", "RS-CL, adapter output h"]
 
     # kill a fresh pipeline as soon as its first training stage has finished, then resume
     out = tmp_path / "killed"

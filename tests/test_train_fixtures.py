@@ -55,7 +55,7 @@ def make_dataset(root: Path, episodes: int = 2, length: int = 40, size: int = 32
 
 
 def make_backbone(root: Path, data: Path, steps: int = 3) -> Path:
-    from rsclviz.model.backbone import pretrain_backbone
+    from rsclviz.train.pretrain import pretrain_backbone
     pretrain_backbone(data, root, size="tiny", steps=steps, batch_size=16, progress=False)
     return root
 

@@ -19,6 +19,7 @@ def pipeline(
     size: Annotated[str, typer.Option(help="model size: small (default) or tiny")] = "small",
     steps: Annotated[Optional[int], typer.Option(help="training steps (default: the trainer's)")] = None,
     pretrain_steps: Annotated[Optional[int], typer.Option(help="backbone pre-training steps")] = None,
+    backbone_objective: Annotated[str, typer.Option(help="backbone pre-training: simclr or grounding")] = "simclr",
     stride: Annotated[Optional[int], typer.Option(help="extraction stride (default 4 quick, 16 paper)")] = None,
     episodes: Annotated[Optional[int], typer.Option(help="override the preset's episode count")] = None,
     tasks: Annotated[Optional[str], typer.Option(help="override the preset's tasks")] = None,
@@ -37,7 +38,7 @@ def pipeline(
         raise RsclvizError(f"--seeds: expected integers like 0,1,2, got {seeds!r}") from None
     methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
     cfg = PipelineConfig(preset=preset, seeds=seed_list, size=size, steps=steps,
-                         pretrain_steps=pretrain_steps, stride=stride, episodes=episodes,
+                         pretrain_steps=pretrain_steps, backbone_objective=backbone_objective, stride=stride, episodes=episodes,
                          tasks=tasks, image_size=image_size, projections=methods,
                          eval_episodes=evaluate)
     report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True))

@@ -16,19 +16,24 @@ def pretrain_backbone_cmd(
     data: Annotated[Path, typer.Option(help="LeRobot dataset directory (camera frames)")],
     out: Annotated[Path, typer.Option(help="output directory, e.g. backbones/NAME")],
     size: Annotated[str, typer.Option(help="backbone size: tiny or small")] = "small",
-    steps: Annotated[Optional[int], typer.Option(help="SimCLR steps (default: the size's preset)")] = None,
-    batch_size: Annotated[Optional[int], typer.Option(help="frames per SimCLR batch")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="optimisation steps (default: the size's preset)")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(help="frames per batch")] = None,
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
     threads: Annotated[int, typer.Option(help="torch threads")] = 1,
+    objective: Annotated[str, typer.Option(help="simclr (the dataset's frames) or grounding (annotated "
+                                                "renders of fresh rollouts: object positions)")] = "simclr",
+    rollouts: Annotated[Optional[int], typer.Option(help="grounding: rollouts to render (default: the size's)")] = None,
+    workers: Annotated[int, typer.Option(help="grounding: render processes")] = 2,
 ) -> None:
-    """Self-supervised (SimCLR) pre-training of the frozen backbone on camera frames only."""
+    """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
-    from rsclviz.model.backbone import META, pretrain_backbone
+    from rsclviz.model.backbone import META
+    from rsclviz.train.pretrain import pretrain_backbone
 
     if (out / META).exists():
         raise RsclvizError(f"{out}: a backbone already exists there")
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
-                                threads=threads)
+                                threads=threads, objective=objective, rollouts=rollouts, workers=workers)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

@@ -12,19 +12,17 @@ It plays the paper's pre-trained VLM, whose embeddings are dominated by visual a
     out.tokens                                       # float32 [B, N, d], N = text_tokens + V * grid^2
     out.view_slices                                  # [(start, stop)] per view: tokens of view v
 
-Pre-training (`pretrain_backbone`) is SimCLR on single camera frames (random resized crop, flip,
-colour jitter, grayscale; NT-Xent loss): it never sees states or actions. Saved as
-`backbone.safetensors` + `backbone.json` (config, cameras, sha256 of the weights).
+Pre-training (`rsclviz.train.pretrain`: SimCLR on the dataset's frames, or grounding on annotated
+renders) never sees states or actions. Saved as `backbone.safetensors` + `backbone.json` (config,
+cameras, sha256 of the weights).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import re
-import time
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -52,8 +50,10 @@ class BackboneConfig:
     text_tokens: int = 8
     vocab_buckets: int = 4096
     cameras: list[str] = field(default_factory=list)  # view order (set from the dataset)
-    # SimCLR pre-training
-    proj_dim: int = 64
+    # pre-training (rsclviz.train.pretrain): "simclr" or "grounding"
+    objective: str = "simclr"
+    rollouts: int = 400         # grounding: annotated expert rollouts rendered
+    proj_dim: int = 64          # simclr
     temperature: float = 0.2
     steps: int = 200
     batch_size: int = 128
@@ -64,9 +64,11 @@ class BackboneConfig:
     def for_size(cls, size: str, **kw: Any) -> "BackboneConfig":
         if size == "tiny":
             base = dict(size="tiny", d=16, image_size=32, grid=2, channels=(8, 16), text_tokens=4,
-                        vocab_buckets=256, proj_dim=16, steps=5, batch_size=16)
+                        vocab_buckets=256, proj_dim=16, steps=5, batch_size=16, rollouts=6)
         elif size == "small":
             base = dict(size="small")
+            if kw.get("objective") == "grounding":  # measured (issue 11): 1500 steps of 64, lr 2e-3
+                base.update(steps=1500, batch_size=64, lr=2e-3)
         else:
             raise RsclvizError(f"unknown backbone size {size!r}; expected tiny or small")
         base.update(kw)
@@ -184,178 +186,6 @@ class Backbone(nn.Module):
         tokens = tokens + sinusoid(tokens.shape[1], self.d)
         text_slice, view_slices = self.layout(v)
         return BackboneOutput(tokens, view_slices, text_slice)
-
-
-# ------------------------------------------------------------------------------------------------
-# SimCLR pre-training
-
-def simclr_augment(images: torch.Tensor, out_size: int, g: torch.Generator) -> torch.Tensor:
-    """uint8 [B, H, W, 3] -> one random view float32 [B, 3, out, out] in [-1, 1]."""
-    x = images.permute(0, 3, 1, 2).float().div_(255.0)
-    b = x.shape[0]
-    u = lambda *s: torch.rand(*s, generator=g)  # noqa: E731
-    area = 0.3 + 0.7 * u(b)
-    logr = (u(b) * 2 - 1) * math.log(4 / 3)
-    w = torch.sqrt(area * torch.exp(logr)).clamp(max=1.0)
-    h = torch.sqrt(area / torch.exp(logr)).clamp(max=1.0)
-    cx = (u(b) * 2 - 1) * (1 - w)
-    cy = (u(b) * 2 - 1) * (1 - h)
-    flip = torch.where(u(b) < 0.5, -1.0, 1.0)
-    theta = torch.zeros(b, 2, 3)
-    theta[:, 0, 0], theta[:, 0, 2] = w * flip, cx
-    theta[:, 1, 1], theta[:, 1, 2] = h, cy
-    grid = F.affine_grid(theta, [b, 3, out_size, out_size], align_corners=False)
-    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
-    jitter = (u(b) < 0.8).float()[:, None, None, None]
-    bright = 1 + (u(b) * 0.8 - 0.4)[:, None, None, None] * jitter
-    contrast = 1 + (u(b) * 0.8 - 0.4)[:, None, None, None] * jitter
-    sat = 1 + (u(b) * 0.8 - 0.4)[:, None, None, None] * jitter
-    x = x * bright
-    mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    x = (x - mean) * contrast + mean
-    gray = (0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3])
-    x = (x - gray) * sat + gray
-    to_gray = (u(b) < 0.2).float()[:, None, None, None]
-    x = x * (1 - to_gray) + gray * to_gray
-    return x.clamp(0, 1).mul(2).sub(1)
-
-
-def nt_xent(z1: torch.Tensor, z2: torch.Tensor, temperature: float) -> torch.Tensor:
-    """SimCLR loss for paired views z1, z2 [B, p]."""
-    z = F.normalize(torch.cat([z1, z2]), dim=1)
-    b = z1.shape[0]
-    logits = z @ z.T / temperature
-    logits = logits.masked_fill(torch.eye(2 * b, dtype=torch.bool), float("-inf"))
-    target = torch.cat([torch.arange(b, 2 * b), torch.arange(0, b)])
-    return F.cross_entropy(logits, target)
-
-
-def _load_frames(ds, cameras: list[str], stride: int) -> torch.Tensor:
-    """Every `stride`-th frame of every camera, uint8 [M, H, W, 3], decoded episode by episode
-    into one preallocated array (concatenating per-episode arrays peaked at twice the frames'
-    size: 4.0 GB for 1.8 GB of frames on the paper preset; now 2.5 GB in all)."""
-    counts = [len(range(0, ds.episode_length(i), stride)) * len(cameras) for i in ds.episode_indices]
-    out: np.ndarray | None = None
-    at = 0
-    for i, n in zip(ds.episode_indices, counts):
-        ep = ds.load_episode(i, images=True, cameras=cameras)
-        for c in cameras:
-            f = ep.images[c][::stride]
-            if out is None:
-                out = np.empty((sum(counts), *f.shape[1:]), np.uint8)
-            if f.shape[1:] != out.shape[1:]:
-                raise RsclvizError(f"{ds.root}: camera {c!r} frames are {f.shape[1:3]}, other frames "
-                                   f"{out.shape[1:3]}; pre-training needs one resolution")
-            out[at:at + len(f)] = f
-            at += len(f)
-    if out is None or at != len(out):
-        raise RsclvizError(f"{ds.root}: episode lengths disagree with the decoded frames")
-    return torch.from_numpy(out)
-
-
-def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str = "small",
-                      steps: int | None = None, batch_size: int | None = None, seed: int = 0,
-                      frame_stride: int = 1, progress: bool = True, threads: int = 1,
-                      max_frame_bytes: int = 2 << 30) -> dict[str, Any]:
-    """SimCLR-pre-train a backbone on the dataset's camera frames and save it to `out`.
-
-    Frames are held in memory as uint8: every `frame_stride`-th frame of every camera, the
-    stride raised (and reported in the summary) until they fit in `max_frame_bytes` (2 GiB:
-    the paper preset's 65k frames at 96x96 fit at stride 1; a 224x224 dataset keeps ~14k).
-
-    `threads`: torch threads during pre-training (1: steadier than 2 on a shared 2-core machine).
-
-    Returns a summary dict (steps, time_s, first/final loss, parameter count)."""
-    from rsclviz.datasets.reader import open_dataset
-
-    ds = open_dataset(data)
-    if not ds.cameras:
-        raise RsclvizError(f"{ds.root}: no camera features to pre-train a backbone on")
-    kw: dict[str, Any] = {"cameras": ds.cameras, "seed": seed}
-    if steps is not None:
-        kw["steps"] = steps
-    if batch_size is not None:
-        kw["batch_size"] = batch_size
-    cfg = BackboneConfig.for_size(size, **kw)
-    torch.manual_seed(seed)
-    torch.set_flush_denormal(True)   # see rsclviz.train.trainer.train; reset below
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        return _pretrain(ds, cfg, out, seed, _fit_stride(ds, cfg.cameras, frame_stride, max_frame_bytes), progress)
-    finally:
-        torch.set_flush_denormal(False)
-        torch.set_num_threads(n_threads)
-
-
-def _fit_stride(ds, cameras: list[str], stride: int, max_bytes: int) -> int:
-    """The smallest stride >= `stride` whose frames fit in `max_bytes`."""
-    if stride < 1:
-        raise RsclvizError(f"frame stride must be >= 1, got {stride}")
-    px = sum(int(np.prod(ds.camera_resolution(c))) * 3 for c in cameras)  # bytes per time step
-    lengths = [ds.episode_length(i) for i in ds.episode_indices]
-    if not lengths:
-        raise RsclvizError(f"{ds.root}: no episodes to pre-train on")
-    size = lambda s: sum(len(range(0, n, s)) for n in lengths) * px  # noqa: E731
-    while stride < max(lengths) and size(stride) > max_bytes:
-        stride += 1
-    if size(stride) > max_bytes:
-        raise RsclvizError(f"{ds.root}: even one frame per episode ({size(stride) / 2**30:.1f} GiB) exceeds "
-                           f"the {max_bytes / 2**30:.1f} GiB frame budget")
-    return stride
-
-
-def _pretrain(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int, progress: bool) -> dict[str, Any]:
-    from rsclviz.io import write_json, write_text
-    from rsclviz.progress import make_progress
-
-    model = Backbone(cfg)
-    head = nn.Sequential(nn.Linear(cfg.d, cfg.d), nn.GELU(), nn.Linear(cfg.d, cfg.proj_dim))
-    params = list(model.encoder.parameters()) + list(head.parameters())
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-4)
-    frames = _load_frames(ds, cfg.cameras, frame_stride)
-    g = torch.Generator().manual_seed(seed)
-    t0 = time.perf_counter()
-    log: list[dict[str, Any]] = []
-    warm = max(1, cfg.steps // 20)
-    with make_progress(transient=False) if progress else _Null() as bar:
-        task = bar.add_task("pretrain-backbone (SimCLR)", total=cfg.steps, info="") if progress else None
-        for step in range(1, cfg.steps + 1):
-            lr = cfg.lr * min(1.0, step / warm) * 0.5 * (1 + math.cos(math.pi * (step - 1) / cfg.steps))
-            for grp in opt.param_groups:
-                grp["lr"] = lr
-            idx = torch.randint(0, frames.shape[0], (cfg.batch_size,), generator=g)
-            imgs = frames[idx]
-            v1 = simclr_augment(imgs, cfg.image_size, g)
-            v2 = simclr_augment(imgs, cfg.image_size, g)
-            f = model.encoder(torch.cat([v1, v2])).mean(dim=1)
-            p = head(f)
-            loss = nt_xent(p[: cfg.batch_size], p[cfg.batch_size:], cfg.temperature)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            log.append({"step": step, "loss": float(loss.detach()), "lr": lr,
-                        "time_s": round(time.perf_counter() - t0, 3)})
-            if progress:
-                bar.update(task, advance=1, info=f"loss {float(loss.detach()):.3f}")
-    elapsed = time.perf_counter() - t0
-    out = Path(out)
-    save_backbone(model, out)
-    write_text(out / "pretrain_metrics.jsonl", "".join(json.dumps(r) + "\n" for r in log))
-    summary = {"steps": cfg.steps, "batch_size": cfg.batch_size, "time_s": round(elapsed, 1),
-               "first_loss": log[0]["loss"], "final_loss": float(np.mean([r["loss"] for r in log[-10:]])),
-               "params": sum(p.numel() for p in model.encoder.parameters()),
-               "frames": int(frames.shape[0]), "frame_stride": frame_stride, "dataset": os.fspath(ds.root)}
-    write_json(out / "pretrain_summary.json", summary)
-    return summary
-
-
-class _Null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,0 +1,357 @@
+"""Pre-training the frozen backbone without robot states or actions: two objectives.
+
+- `simclr`: contrastive on single camera frames of the dataset (random resized crop, flip, colour
+  jitter, grayscale; NT-Xent). Its augmentations make the features invariant to exactly the
+  colour and position of the task objects (measured: a ridge probe of the reach target from
+  its tokens does no better than the mean position).
+- `grounding`: the way VLMs learn where things are: separately rendered, annotated frames
+  (`rsclviz.sim.annotated`: fresh expert rollouts in the dataset's cameras and scene families,
+  seeds and variants no dataset uses) and a linear head on the flattened image tokens that
+  regresses each task object's world position (masked MSE). Linear, so that the positions are
+  linear in the frozen tokens, as a probe or the adapter reads them. The head is saved next to
+  the backbone (`grounding_head.safetensors`) so the tokens' object read-out can be checked.
+
+    summary = pretrain_backbone("data/quick", "backbones/quick", objective="grounding")
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from rsclviz.errors import RsclvizError
+from rsclviz.model.backbone import Backbone, BackboneConfig, preprocess, save_backbone
+
+OBJECTIVES = ("simclr", "grounding")
+HEAD = "grounding_head.safetensors"
+LABEL_SCALE = 0.1   # m: positions are regressed as (y - mean) / LABEL_SCALE
+VAL_FRACTION = 0.1  # of the rollouts, held out to report the head's error
+
+
+def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str = "small",
+                      steps: int | None = None, batch_size: int | None = None, seed: int = 0,
+                      frame_stride: int = 1, progress: bool = True, threads: int = 1,
+                      max_frame_bytes: int = 2 << 30, objective: str = "simclr",
+                      rollouts: int | None = None, workers: int = 2) -> dict[str, Any]:
+    """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
+
+    simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
+    every camera, the stride raised (and reported) until they fit in `max_frame_bytes`.
+    grounding: on annotated frames of `rollouts` fresh expert rollouts (default: the size's
+    preset) in the dataset's scene families and tasks, rendered with `workers` processes at the
+    dataset's resolution; the dataset's own frames are not used.
+    `threads`: torch threads (1: steadier than 2 on a shared 2-core machine)."""
+    from rsclviz.datasets.reader import open_dataset
+
+    if objective not in OBJECTIVES:
+        raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    ds = open_dataset(data)
+    if not ds.cameras:
+        raise RsclvizError(f"{ds.root}: no camera features to pre-train a backbone on")
+    kw: dict[str, Any] = {"cameras": ds.cameras, "seed": seed, "objective": objective}
+    if steps is not None:
+        kw["steps"] = steps
+    if batch_size is not None:
+        kw["batch_size"] = batch_size
+    if rollouts is not None:
+        kw["rollouts"] = rollouts
+    cfg = BackboneConfig.for_size(size, **kw)
+    torch.manual_seed(seed)
+    torch.set_flush_denormal(True)   # see rsclviz.train.trainer.train; reset below
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        if objective == "simclr":
+            stride = _fit_stride(ds, cfg.cameras, frame_stride, max_frame_bytes)
+            return _pretrain_simclr(ds, cfg, out, seed, stride, progress)
+        return _pretrain_grounding(ds, cfg, out, seed, progress, workers)
+    finally:
+        torch.set_flush_denormal(False)
+        torch.set_num_threads(n_threads)
+
+
+# ------------------------------------------------------------------------------------------------
+# SimCLR
+
+def simclr_augment(images: torch.Tensor, out_size: int, g: torch.Generator) -> torch.Tensor:
+    """uint8 [B, H, W, 3] -> one random view float32 [B, 3, out, out] in [-1, 1]."""
+    x = images.permute(0, 3, 1, 2).float().div_(255.0)
+    b = x.shape[0]
+    u = lambda *s: torch.rand(*s, generator=g)  # noqa: E731
+    area = 0.3 + 0.7 * u(b)
+    logr = (u(b) * 2 - 1) * math.log(4 / 3)
+    w = torch.sqrt(area * torch.exp(logr)).clamp(max=1.0)
+    h = torch.sqrt(area / torch.exp(logr)).clamp(max=1.0)
+    cx = (u(b) * 2 - 1) * (1 - w)
+    cy = (u(b) * 2 - 1) * (1 - h)
+    flip = torch.where(u(b) < 0.5, -1.0, 1.0)
+    theta = torch.zeros(b, 2, 3)
+    theta[:, 0, 0], theta[:, 0, 2] = w * flip, cx
+    theta[:, 1, 1], theta[:, 1, 2] = h, cy
+    grid = F.affine_grid(theta, [b, 3, out_size, out_size], align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    jitter = (u(b) < 0.8).float()[:, None, None, None]
+    bright = 1 + (u(b) * 0.8 - 0.4)[:, None, None, None] * jitter
+    contrast = 1 + (u(b) * 0.8 - 0.4)[:, None, None, None] * jitter
+    sat = 1 + (u(b) * 0.8 - 0.4)[:, None, None, None] * jitter
+    x = x * bright
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * contrast + mean
+    gray = (0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3])
+    x = (x - gray) * sat + gray
+    to_gray = (u(b) < 0.2).float()[:, None, None, None]
+    x = x * (1 - to_gray) + gray * to_gray
+    return x.clamp(0, 1).mul(2).sub(1)
+
+
+def nt_xent(z1: torch.Tensor, z2: torch.Tensor, temperature: float) -> torch.Tensor:
+    """SimCLR loss for paired views z1, z2 [B, p]."""
+    z = F.normalize(torch.cat([z1, z2]), dim=1)
+    b = z1.shape[0]
+    logits = z @ z.T / temperature
+    logits = logits.masked_fill(torch.eye(2 * b, dtype=torch.bool), float("-inf"))
+    target = torch.cat([torch.arange(b, 2 * b), torch.arange(0, b)])
+    return F.cross_entropy(logits, target)
+
+
+def _load_frames(ds, cameras: list[str], stride: int) -> torch.Tensor:
+    """Every `stride`-th frame of every camera, uint8 [M, H, W, 3], decoded episode by episode
+    into one preallocated array (concatenating per-episode arrays peaked at twice the frames'
+    size: 4.0 GB for 1.8 GB of frames on the paper preset; now 2.5 GB in all)."""
+    counts = [len(range(0, ds.episode_length(i), stride)) * len(cameras) for i in ds.episode_indices]
+    out: np.ndarray | None = None
+    at = 0
+    for i, n in zip(ds.episode_indices, counts):
+        ep = ds.load_episode(i, images=True, cameras=cameras)
+        for c in cameras:
+            f = ep.images[c][::stride]
+            if out is None:
+                out = np.empty((sum(counts), *f.shape[1:]), np.uint8)
+            if f.shape[1:] != out.shape[1:]:
+                raise RsclvizError(f"{ds.root}: camera {c!r} frames are {f.shape[1:3]}, other frames "
+                                   f"{out.shape[1:3]}; pre-training needs one resolution")
+            out[at:at + len(f)] = f
+            at += len(f)
+    if out is None or at != len(out):
+        raise RsclvizError(f"{ds.root}: episode lengths disagree with the decoded frames")
+    return torch.from_numpy(out)
+
+
+def _fit_stride(ds, cameras: list[str], stride: int, max_bytes: int) -> int:
+    """The smallest stride >= `stride` whose frames fit in `max_bytes`."""
+    if stride < 1:
+        raise RsclvizError(f"frame stride must be >= 1, got {stride}")
+    px = sum(int(np.prod(ds.camera_resolution(c))) * 3 for c in cameras)  # bytes per time step
+    lengths = [ds.episode_length(i) for i in ds.episode_indices]
+    if not lengths:
+        raise RsclvizError(f"{ds.root}: no episodes to pre-train on")
+    size = lambda s: sum(len(range(0, n, s)) for n in lengths) * px  # noqa: E731
+    while stride < max(lengths) and size(stride) > max_bytes:
+        stride += 1
+    if size(stride) > max_bytes:
+        raise RsclvizError(f"{ds.root}: even one frame per episode ({size(stride) / 2**30:.1f} GiB) exceeds "
+                           f"the {max_bytes / 2**30:.1f} GiB frame budget")
+    return stride
+
+
+class _Null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def _schedule(step: int, cfg: BackboneConfig) -> float:
+    """Linear warmup over the first 5% of steps, then cosine."""
+    warm = max(1, cfg.steps // 20)
+    return cfg.lr * min(1.0, step / warm) * 0.5 * (1 + math.cos(math.pi * (step - 1) / cfg.steps))
+
+
+def _bar(progress: bool, label: str, total: int):
+    from rsclviz.progress import make_progress
+
+    bar = make_progress(transient=False) if progress else _Null()
+    return bar, (lambda b: b.add_task(label, total=total, info="") if progress else None)
+
+
+def _pretrain_simclr(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int, progress: bool) -> dict[str, Any]:
+    model = Backbone(cfg)
+    head = nn.Sequential(nn.Linear(cfg.d, cfg.d), nn.GELU(), nn.Linear(cfg.d, cfg.proj_dim))
+    params = list(model.encoder.parameters()) + list(head.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-4)
+    frames = _load_frames(ds, cfg.cameras, frame_stride)
+    g = torch.Generator().manual_seed(seed)
+    t0 = time.perf_counter()
+    log: list[dict[str, Any]] = []
+    bar, add = _bar(progress, "pretrain-backbone (SimCLR)", cfg.steps)
+    with bar:
+        task = add(bar)
+        for step in range(1, cfg.steps + 1):
+            lr = _schedule(step, cfg)
+            for grp in opt.param_groups:
+                grp["lr"] = lr
+            idx = torch.randint(0, frames.shape[0], (cfg.batch_size,), generator=g)
+            imgs = frames[idx]
+            v1 = simclr_augment(imgs, cfg.image_size, g)
+            v2 = simclr_augment(imgs, cfg.image_size, g)
+            f = model.encoder(torch.cat([v1, v2])).mean(dim=1)
+            p = head(f)
+            loss = nt_xent(p[: cfg.batch_size], p[cfg.batch_size:], cfg.temperature)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            log.append({"step": step, "loss": float(loss.detach()), "lr": lr,
+                        "time_s": round(time.perf_counter() - t0, 3)})
+            if progress:
+                bar.update(task, advance=1, info=f"loss {float(loss.detach()):.3f}")
+    return _finish(model, out, log, time.perf_counter() - t0, ds,
+                   {"frames": int(frames.shape[0]), "frame_stride": frame_stride})
+
+
+def _finish(model: Backbone, out, log: list[dict[str, Any]], elapsed: float, ds, extra: dict[str, Any]) -> dict[str, Any]:
+    from rsclviz.io import write_json, write_text
+
+    out = Path(out)
+    save_backbone(model, out)
+    write_text(out / "pretrain_metrics.jsonl", "".join(json.dumps(r) + "\n" for r in log))
+    cfg = model.cfg
+    summary = {"objective": cfg.objective, "steps": cfg.steps, "batch_size": cfg.batch_size,
+               "time_s": round(elapsed, 1), "first_loss": log[0]["loss"],
+               "final_loss": float(np.mean([r["loss"] for r in log[-10:]])),
+               "params": sum(p.numel() for p in model.encoder.parameters()), **extra,
+               "dataset": os.fspath(ds.root)}
+    write_json(out / "pretrain_summary.json", summary)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------
+# grounding
+
+def grounding_head(cfg: BackboneConfig, n_views: int) -> nn.Linear:
+    """The read-out: flattened image tokens [B, V * grid^2 * d] -> object positions [B, LABEL_DIM]."""
+    from rsclviz.sim.annotated import LABEL_DIM
+
+    return nn.Linear(n_views * cfg.tokens_per_view() * cfg.d, LABEL_DIM)
+
+
+def image_features(model: Backbone, x: torch.Tensor) -> torch.Tensor:
+    """Preprocessed views [B, V, 3, S, S] -> flattened image tokens [B, V * grid^2 * d] (no text, no
+    position code: what the head reads)."""
+    b, v = x.shape[:2]
+    return model.encoder(x.flatten(0, 1)).reshape(b, -1)
+
+
+def _dataset_scenes(ds) -> tuple[list[str], list[int]]:
+    """The tasks (that have annotated objects) and scene families of a generated dataset."""
+    from rsclviz.sim.annotated import TASKS
+    from rsclviz.sim.scenes import N_FAMILIES
+
+    metas = [ds.episode_meta(i) for i in ds.episode_indices]
+    tasks = sorted({m.get("task_name") for m in metas} & set(TASKS))
+    fams = sorted({int(m["family"]) for m in metas if isinstance(m.get("family"), int)})
+    if not tasks:
+        raise RsclvizError(f"{ds.root}: objective 'grounding' renders rsclviz scenes and needs an "
+                           f"rsclviz-generated dataset (tasks {', '.join(TASKS)}); use objective 'simclr'")
+    return tasks, fams or list(range(N_FAMILIES))
+
+
+def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool, workers: int) -> dict[str, Any]:
+    from rsclviz.sim.annotated import annotated_frames, label_slices
+
+    tasks, fams = _dataset_scenes(ds)
+    res = {tuple(ds.camera_resolution(c)) for c in cfg.cameras}
+    if len(res) != 1 or len(set(next(iter(res)))) != 1:
+        raise RsclvizError(f"{ds.root}: grounding renders square views of one resolution; cameras have {sorted(res)}")
+    t_render = time.perf_counter()
+    fr = annotated_frames(cfg.rollouts, cameras=cfg.cameras, image_size=int(next(iter(res))[0]),
+                          tasks=tasks, families=fams, seed=seed, workers=workers)
+    t_render = time.perf_counter() - t_render
+    n, v = fr.images.shape[:2]
+    # views resized once and kept as uint8 at the backbone's resolution (a quarter of float16's bytes)
+    x = torch.cat([((preprocess(torch.from_numpy(fr.images[i:i + 256].reshape(-1, *fr.images.shape[2:])),
+                                cfg.image_size) + 1) * 127.5).round().to(torch.uint8)
+                   for i in range(0, n, 256)]).reshape(n, v, 3, cfg.image_size, cfg.image_size)
+    val = fr.episode >= round(cfg.rollouts * (1 - VAL_FRACTION))
+    if val.all() or not val.any():
+        val = np.zeros(n, bool)
+    tr = np.flatnonzero(~val)
+    y, m = torch.from_numpy(fr.labels), torch.from_numpy(fr.mask)
+    mu = (y[tr] * m[tr]).sum(0) / m[tr].sum(0).clamp(min=1)
+    target = (y - mu) / LABEL_SCALE * m
+
+    model = Backbone(cfg)
+    head = grounding_head(cfg, v)
+    opt = torch.optim.AdamW(list(model.encoder.parameters()) + list(head.parameters()), lr=cfg.lr, weight_decay=1e-4)
+    g = np.random.default_rng(seed)
+    as_input = lambda idx: x[idx].float().div_(127.5).sub_(1.0)  # noqa: E731
+    t0 = time.perf_counter()
+    log: list[dict[str, Any]] = []
+    bar, add = _bar(progress, "pretrain-backbone (grounding)", cfg.steps)
+    with bar:
+        task = add(bar)
+        for step in range(1, cfg.steps + 1):
+            lr = _schedule(step, cfg)
+            for grp in opt.param_groups:
+                grp["lr"] = lr
+            idx = g.choice(tr, cfg.batch_size)
+            p = head(image_features(model, as_input(idx)))
+            loss = ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            log.append({"step": step, "loss": float(loss.detach()), "lr": lr,
+                        "time_s": round(time.perf_counter() - t0, 3)})
+            if progress:
+                bar.update(task, advance=1, info=f"loss {float(loss.detach()):.4f}")
+    elapsed = time.perf_counter() - t0
+    errors = {}
+    if val.any():  # the head on held-out rollouts: RMSE per object (cm), and predicting the mean
+        vi = np.flatnonzero(val)
+        model.eval()
+        with torch.no_grad():
+            pv = torch.cat([head(image_features(model, as_input(vi[s:s + 256]))) for s in range(0, len(vi), 256)])
+        model.train()
+        pv = pv * LABEL_SCALE + mu
+        for name, sl in label_slices().items():
+            rows = m[vi, sl.start] > 0
+            if rows.any():
+                yy = y[vi][rows][:, sl]
+                rms = lambda e: round(100 * float(e.pow(2).sum(1).mean().sqrt()), 2)  # noqa: E731
+                errors[name] = {"head_cm": rms(pv[rows][:, sl] - yy), "mean_cm": rms(yy - mu[sl])}
+    summary = _finish(model, out, log, elapsed, ds,
+                      {"rollouts": cfg.rollouts, "frames": int(n), "tasks": tasks, "families": fams,
+                       "render_s": round(t_render, 1), "heldout_rollouts": int(len(np.unique(fr.episode[val]))),
+                       "heldout_error": errors})
+    save_head(head, mu, Path(out) / HEAD)
+    return summary
+
+
+def save_head(head: nn.Linear, mu: torch.Tensor, path: Path) -> None:
+    from safetensors.torch import save_file
+
+    from rsclviz.io import atomic_path
+
+    state = {"weight": head.weight.detach().contiguous(), "bias": head.bias.detach().contiguous(),
+             "mean": mu.float().contiguous(), "scale": torch.tensor([LABEL_SCALE])}
+    with atomic_path(path, suffix=".safetensors") as tmp:
+        save_file(state, str(tmp), metadata={"format": "rsclviz-grounding-head"})
+
+
+def load_head(path: str | os.PathLike) -> tuple[nn.Linear, torch.Tensor, float]:
+    """(head, label mean [LABEL_DIM], scale): positions = head(image tokens) * scale + mean."""
+    from safetensors.torch import load_file
+
+    st = load_file(str(path))
+    head = nn.Linear(st["weight"].shape[1], st["weight"].shape[0])
+    head.load_state_dict({"weight": st["weight"], "bias": st["bias"]})
+    return head.eval(), st["mean"], float(st["scale"][0])

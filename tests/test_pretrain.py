@@ -1,0 +1,99 @@
+"""Backbone pre-training objectives (rsclviz.train.pretrain) and the annotated frames of the
+grounding objective (rsclviz.sim.annotated)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rsclviz.errors import RsclvizError
+from rsclviz.sim.annotated import LABEL_DIM, SEED_BASE, annotated_frames, label_slices, object_labels
+from rsclviz.sim.plan import episode_seed
+from rsclviz.sim.rollout import simulate
+from test_train_fixtures import one_thread  # noqa: F401
+
+
+def _phase_rows(traj, names):
+    T = len(traj.features["action"])
+    starts = [p["start"] for p in traj.phases] + [T]
+    return np.concatenate([np.arange(starts[k], starts[k + 1]) for k, p in enumerate(traj.phases)
+                           if p["name"] in names])
+
+
+@pytest.mark.parametrize("task,obj,phases,tol", [
+    ("reach", "target", ("hold",), 0.02),                 # the TCP holds at the target
+    ("pick_place", "cube", ("lift", "carry", "lower"), 0.03),   # the grasped cube moves with the TCP
+    ("open_door", "handle", ("grasp",), 0.03),            # the TCP holds the handle (door angle from physics)
+])
+def test_object_labels_agree_with_where_the_expert_holds_the_gripper(task, obj, phases, tol):
+    # two independent paths: the label (layout, cube pose, or handle kinematics at the simulated
+    # door angle) and the TCP position the physics reports while the expert holds that object
+    traj = simulate(task, seed=SEED_BASE + 11)
+    y, m = object_labels(task, traj.layout, traj.features["observation.environment_state"])
+    sl = label_slices()[obj]
+    assert m[sl].all() and m.sum() == sum(m[s].sum() for n, s in label_slices().items()
+                                             if n in {"reach": ("target",), "pick_place": ("cube", "place"),
+                                                      "open_door": ("handle",)}[task])
+    rows = _phase_rows(traj, phases)
+    tcp = traj.features["observation.state"][rows, :3]
+    err = np.linalg.norm(y[rows][:, sl] - tcp[:, :sl.stop - sl.start], axis=1)
+    assert err.max() < tol, (task, err.max())
+
+
+def test_annotated_frames_are_deterministic_and_outside_every_dataset_seed():
+    a = annotated_frames(3, image_size=16, every=20, workers=1)
+    b = annotated_frames(3, image_size=16, every=20, workers=2)
+    assert np.array_equal(a.images, b.images) and np.array_equal(a.labels, b.labels)
+    assert a.images.shape[1:] == (3, 16, 16, 3) and a.labels.shape[1] == LABEL_DIM == a.mask.shape[1]
+    assert sorted(set(a.episode)) == [0, 1, 2] and set(a.family) <= {0, 1, 2, 3}
+    # one task per rollout, round-robin: reach, pick_place, open_door
+    assert [tuple(a.mask[a.episode == k][0].nonzero()[0]) for k in range(3)] == [(0, 1, 2), (3, 4, 5, 6, 7), (8, 9, 10)]
+    # generated datasets draw 32-bit physics seeds
+    assert max(episode_seed(s, i) for s in range(3) for i in range(200)) < SEED_BASE
+    with pytest.raises(RsclvizError, match="n_episodes >= 1"):
+        annotated_frames(0)
+
+
+def _generated(tmp_path):
+    from rsclviz.sim.generate import generate
+    from rsclviz.sim.plan import make_args
+
+    data = tmp_path / "data"
+    generate(data, make_args(preset=None, episodes=3, tasks=None, families=None, image_size=32, seed=0,
+                             replay_from=None), workers=1, progress=False)
+    return data
+
+
+def test_grounding_backbone_learns_object_positions_and_keeps_its_head(tmp_path):
+    from rsclviz.model.backbone import load_backbone
+    from rsclviz.train.pretrain import HEAD, image_features, load_head, pretrain_backbone
+
+    data = _generated(tmp_path)
+    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=150, batch_size=32, rollouts=6,
+                          objective="grounding", workers=1, progress=False)
+    assert s["objective"] == "grounding" and s["tasks"] == ["open_door", "pick_place", "reach"]
+    assert s["final_loss"] < 0.6 * s["first_loss"]   # normalized MSE of the positions
+    meta = json.loads((tmp_path / "bb" / "backbone.json").read_text())
+    assert meta["config"]["objective"] == "grounding" and meta["config"]["rollouts"] == 6
+    bb = load_backbone(tmp_path / "bb")
+    head, mean, scale = load_head(tmp_path / "bb" / HEAD)
+    # the saved head reads the saved (frozen) trunk's image tokens
+    x = torch.zeros(2, len(bb.cameras), 3, bb.cfg.image_size, bb.cfg.image_size)
+    p = head(image_features(bb, x)) * scale + mean
+    assert p.shape == (2, LABEL_DIM) and torch.isfinite(p).all()
+
+
+def test_objective_and_dataset_errors(tmp_path):
+    from test_train_fixtures import make_dataset
+
+    from rsclviz.train.pretrain import pretrain_backbone
+
+    data = make_dataset(tmp_path / "synthetic")
+    with pytest.raises(RsclvizError, match="objective must be one of simclr, grounding"):
+        pretrain_backbone(data, tmp_path / "bb", size="tiny", objective="mae", progress=False)
+    with pytest.raises(RsclvizError, match="needs an rsclviz-generated dataset"):
+        pretrain_backbone(data, tmp_path / "bb", size="tiny", objective="grounding", progress=False)
+    assert not (tmp_path / "bb").exists()
