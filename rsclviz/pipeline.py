@@ -38,6 +38,7 @@ class PipelineConfig:
     steps: int | None = None         # training steps (default: the trainer's for `size`)
     pretrain_steps: int | None = None
     backbone_objective: str = "simclr"   # "simclr" or "grounding" (rsclviz.train.pretrain)
+    train_settings: tuple[tuple[str, Any], ...] = ()  # TrainConfig fields for every model (seed, rscl: the pipeline's)
     stride: int | None = None        # extraction stride (default: 4 for quick, 16 for paper)
     episodes: int | None = None      # generator override (default: the preset's)
     tasks: str | None = None
@@ -52,6 +53,13 @@ class PipelineConfig:
             raise RsclvizError(f"--preset must be one of {PRESETS}, got {self.preset!r}")
         if self.backbone_objective not in ("simclr", "grounding"):
             raise RsclvizError(f"backbone_objective must be simclr or grounding, got {self.backbone_objective!r}")
+        if self.train_settings:
+            from rsclviz.model.config import TrainConfig
+
+            fixed = {"seed", "rscl"} & {k for k, _ in self.train_settings}
+            if fixed:
+                raise RsclvizError(f"train_settings: {', '.join(sorted(fixed))} are set by the pipeline")
+            TrainConfig.for_size(self.size, **dict(self.train_settings))  # checked before any work
         if not self.seeds:
             raise RsclvizError("--seeds: give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
@@ -171,7 +179,7 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
     for seed in cfg.seeds:
         for kind, rscl in (("action_only", False), ("rscl", True)):
             run = out / "runs" / f"{kind}-seed{seed}"
-            overrides: dict[str, Any] = {"rscl": rscl, "seed": seed}
+            overrides: dict[str, Any] = {**dict(cfg.train_settings), "rscl": rscl, "seed": seed}
             if cfg.steps is not None:
                 overrides["steps"] = cfg.steps
             tcfg = TrainConfig.for_size(cfg.size, **overrides)

@@ -95,3 +95,23 @@ def test_pipeline_bad_arguments(tmp_path, capsys):
     assert "--preset must be one of" in capsys.readouterr().err
     assert main(["pipeline", "--out", str(tmp_path / "p"), "--seeds", "0,0"]) == 2
     assert "duplicate" in capsys.readouterr().err
+
+
+def test_train_settings_and_backbone_objective_are_checked_before_any_work(tmp_path):
+    from rsclviz.errors import RsclvizError
+    from rsclviz.pipeline import PipelineConfig
+
+    cfg = PipelineConfig(size="tiny", train_settings=(("lr", 1e-3), ("rscl_reduction", "sum")))
+    assert dict(cfg.train_settings)["lr"] == 1e-3
+    with pytest.raises(RsclvizError, match="seed are set by the pipeline"):
+        PipelineConfig(train_settings=(("seed", 3),))
+    with pytest.raises(RsclvizError, match="rscl_reduction must be 'mean' or 'sum'"):
+        PipelineConfig(train_settings=(("rscl_reduction", "max"),))
+    with pytest.raises(RsclvizError, match="backbone_objective must be simclr or grounding"):
+        PipelineConfig(backbone_objective="mae")
+    toml = tmp_path / "t.toml"
+    toml.write_text('rscl_reduction = "max"\n')
+    r = subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(tmp_path / "p"),
+                        "--train-config", str(toml)], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "rscl_reduction" in r.stderr
+    assert not (tmp_path / "p").exists()

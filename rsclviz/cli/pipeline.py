@@ -20,6 +20,7 @@ def pipeline(
     steps: Annotated[Optional[int], typer.Option(help="training steps (default: the trainer's)")] = None,
     pretrain_steps: Annotated[Optional[int], typer.Option(help="backbone pre-training steps")] = None,
     backbone_objective: Annotated[str, typer.Option(help="backbone pre-training: simclr or grounding")] = "simclr",
+    train_config: Annotated[Optional[Path], typer.Option(help="flat TOML of TrainConfig fields for every model")] = None,
     stride: Annotated[Optional[int], typer.Option(help="extraction stride (default 4 quick, 16 paper)")] = None,
     episodes: Annotated[Optional[int], typer.Option(help="override the preset's episode count")] = None,
     tasks: Annotated[Optional[str], typer.Option(help="override the preset's tasks")] = None,
@@ -37,7 +38,12 @@ def pipeline(
     except ValueError:
         raise RsclvizError(f"--seeds: expected integers like 0,1,2, got {seeds!r}") from None
     methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
-    cfg = PipelineConfig(preset=preset, seeds=seed_list, size=size, steps=steps,
+    settings: tuple = ()
+    if train_config is not None:
+        from rsclviz.model.config import read_toml
+
+        settings = tuple(sorted(read_toml(train_config).items()))
+    cfg = PipelineConfig(train_settings=settings, preset=preset, seeds=seed_list, size=size, steps=steps,
                          pretrain_steps=pretrain_steps, backbone_objective=backbone_objective, stride=stride, episodes=episodes,
                          tasks=tasks, image_size=image_size, projections=methods,
                          eval_episodes=evaluate)

@@ -26,6 +26,17 @@ AUGMENTATIONS = ("view", "token", "feature", "span", "none")
 LAMBDA_SCHEDULES = ("cosine", "constant")
 
 
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """A TOML file as a dict (RsclvizError, one line, if unreadable or invalid)."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except OSError as e:
+        raise RsclvizError(f"{path}: cannot read config ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise RsclvizError(f"{path}: invalid TOML ({e})") from None
+
+
 @dataclass
 class TrainConfig:
     # -- model: adapter f_phi (GR00T vlln + vl_self_attention) -------------------------------
@@ -107,13 +118,7 @@ class TrainConfig:
     @classmethod
     def from_toml(cls, path: str | os.PathLike, **overrides: Any) -> "TrainConfig":
         """Read a flat TOML file (keys = field names); `overrides` (e.g. CLI flags) win."""
-        try:
-            with open(path, "rb") as f:
-                d = tomllib.load(f)
-        except OSError as e:
-            raise RsclvizError(f"{path}: cannot read config ({e.strerror})") from None
-        except tomllib.TOMLDecodeError as e:
-            raise RsclvizError(f"{path}: invalid TOML ({e})") from None
+        d = read_toml(path)
         d.update({k: v for k, v in overrides.items() if v is not None})
         return cls.from_dict(d, where=str(path))
 
