@@ -305,6 +305,172 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _listeners(*ports: int) -> set[tuple[str, int]]:
+    """(address, port) of every LISTEN socket on `ports`, any process (read from /proc/net)."""
+    out = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            c = line.split()
+            host, port = c[1].rsplit(":", 1)
+            if c[3] == "0A" and int(port, 16) in ports:
+                raw = bytes.fromhex(host)
+                raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+                fam = socket.AF_INET if len(raw) == 4 else socket.AF_INET6
+                out.add((socket.inet_ntop(fam, raw), int(port, 16)))
+    return out
+
+
+def _refused(host: str, port: int) -> bool:
+    try:
+        socket.create_connection((host, port), timeout=2).close()
+        return False
+    except ConnectionRefusedError:
+        return True
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.add(int(d.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return (Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]) == "Z"
+    except OSError:
+        return True
+
+
+@pytest.mark.parametrize("args, message", [
+    ((0, 9090), "grpc_port: 0 is not a TCP port (1-65535)"),
+    ((9876, 65536), "web_port: 65536 is not a TCP port (1-65535)"),
+    ((True, 9090), "grpc_port: True is not a TCP port (1-65535)"),
+    ((9090, 9090), "grpc_port, web_port: both are 9090; they must differ"),
+    ((9876, 9090, "localhost:1"), "bind: 'localhost:1' is not an IP address (e.g. 127.0.0.1, or "
+                                  "0.0.0.0 for every interface)"),
+    ((9876, 9090, "192.0.2.7"), "bind: 192.0.2.7 is not an address of this machine"),
+])
+def test_check_serve_errors(args, message):
+    from rsclviz.viz.serve import check_serve
+
+    with pytest.raises(RsclvizError) as e:
+        check_serve(*args)
+    assert str(e.value) == message
+
+
+@pytest.mark.parametrize("bind", ["127.0.0.1", "0.0.0.0"])
+def test_check_serve_port_in_use(bind):
+    from rsclviz.viz.serve import check_serve
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        taken, free = s.getsockname()[1], _free_port()
+        with pytest.raises(RsclvizError) as e:
+            check_serve(free, taken, bind)
+        assert str(e.value) == f"web_port: port {taken} is in use on {bind}"
+    assert check_serve(free, taken, "[::1]" if socket.has_ipv6 else bind) in ("::1", bind)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--grpc-port", "70000"], "--grpc-port: 70000 is not a TCP port (1-65535)"),
+    (["--grpc-port", "9000", "--web-port", "9000"], "--grpc-port, --web-port: both are 9000"),
+    (["--bind", "nowhere"], "--bind: 'nowhere' is not an IP address"),
+])
+def test_cli_serve_checks_before_any_work(tmp_path, capsys, args, message):
+    # the bundle does not exist: the port/address error must come first
+    assert main(["view", str(tmp_path / "missing.npz"), "--serve", *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+def test_cli_bind_only_with_serve(tmp_path, capsys):
+    assert main(["view", str(tmp_path / "missing.npz"), "--save", str(tmp_path / "v.rrd"),
+                 "--bind", "0.0.0.0"]) == 2
+    assert capsys.readouterr().err == "rsclviz: error: --bind: only with --serve\n"
+
+
+def test_exposure_warning_and_tunnel():
+    from rsclviz.viz.serve import exposure_warning, tunnel_hint
+
+    for lo in ("127.0.0.1", "127.0.0.2", "::1"):
+        assert exposure_warning(lo, 9876, 9090) is None
+    assert exposure_warning("0.0.0.0", 9876, 9090) == (
+        "serving on every interface: any machine that can reach this one can open the web viewer "
+        "(port 9090) and read the gRPC server (port 9876: the whole recording: embeddings, "
+        "states, camera frames)")
+    assert exposure_warning("10.1.2.3", 1, 2).startswith("serving on 10.1.2.3: ")
+    assert tunnel_hint("0.0.0.0", 9876, 9090) is None
+    hint = tunnel_hint("127.0.0.1", 9876, 9090)
+    assert re.fullmatch(r"ssh -N -L 9090:127\.0\.0\.1:9090 -L 9876:127\.0\.0\.1:9876 \S+", hint)
+    assert "-L 9090:[::1]:9090 -L 9876:[::1]:9876 " in tunnel_hint("::1", 9876, 9090)
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the listening sockets in /proc")
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_serve_listens_on_loopback_only_and_stops(tmp_path, bundles, capsys):
+    from rsclviz.viz.serve import check_serve, rerun_cli_path
+
+    data = viewer.prepare([bundles[0]], n_phases=4)
+    grpc, web = _free_port(), _free_port()
+    lines: list[str] = []
+    server = viewer.serve_recording(data, grpc_port=grpc, web_port=web, wait=False, echo=lines.append)
+    try:
+        assert _listeners(grpc, web) == {("127.0.0.1", grpc), ("127.0.0.1", web)}
+        for port in (grpc, web):  # 127.0.0.2 reaches this machine too, but only a wildcard bind
+            assert _refused("127.0.0.2", port)
+            socket.create_connection(("127.0.0.1", port), timeout=5).close()
+        assert capsys.readouterr().err == ""  # no exposure warning on loopback
+        assert server.url == f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        assert lines[0] == f"serving {data.n_samples} samples: open {server.url}"
+        assert f"ssh -N -L {web}:127.0.0.1:{web} -L {grpc}:127.0.0.1:{grpc} " in lines[1]
+        with urllib.request.urlopen(server.url, timeout=30) as r:
+            assert r.status == 200 and b"<html" in r.read(2000).lower()
+        # what a viewer gets from the proxy: record it with a second rerun (own loopback port)
+        got_path = tmp_path / "served.rrd"
+        reader = subprocess.Popen([rerun_cli_path(), server.uri, "--save", str(got_path), "--bind",
+                                   "127.0.0.1", "--port", str(_free_port())],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            size, stable, deadline = -1, 0, time.time() + 60
+            while stable < 5 and time.time() < deadline:  # until the file stops growing for 1 s
+                time.sleep(0.2)
+                now = got_path.stat().st_size if got_path.exists() else -1
+                stable, size = (stable + 1 if now == size and now > 0 else 0), now
+        finally:
+            reader.terminate()
+            reader.wait(30)
+        got, want = _read(got_path), _read(viewer.save_recording(data, tmp_path / "v.rrd"))
+        assert {k: _rows(v) for k, v in got.items()} == {k: _rows(v) for k, v in want.items()}
+    finally:
+        server.stop()
+    assert not server.running and _gone(server.pid)
+    assert _listeners(grpc, web) == set()
+    assert check_serve(grpc, web) == "127.0.0.1"  # both ports free again
+    server.stop()  # idempotent
+
+
+def test_serve_refuses_a_port_taken_after_the_check(monkeypatch):
+    """A rerun whose gRPC port is taken keeps running with only its web viewer (0.24, 0.26):
+    the server is up only once its own process holds both sockets."""
+    from rsclviz.viz import serve
+
+    monkeypatch.setattr(serve, "check_serve", lambda g, w, b: b)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        taken, web = s.getsockname()[1], _free_port()
+        before = _children(os.getpid())
+        with pytest.raises(RsclvizError, match="the rerun server (failed to start|exited at start)"):
+            serve.start_server(taken, web, timeout=30)
+        assert all(_gone(p) for p in _children(os.getpid()) - before)
+
+
 @pytest.mark.slow
 def test_cli_serve_prints_a_url_that_answers(tmp_path, bundles):
     grpc, web = _free_port(), _free_port()
@@ -328,13 +494,17 @@ def test_cli_serve_prints_a_url_that_answers(tmp_path, bundles):
                 if time.time() > deadline:
                     pytest.fail(f"view --serve printed no URL in 120 s: {err.read_text()}")
         url = line.split("open ", 1)[1].strip()
-        assert url.startswith(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F")
-        assert str(grpc) in url
+        assert url == f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        assert f"-L {web}:127.0.0.1:{web} -L {grpc}:127.0.0.1:{grpc}" in lines.get(timeout=10)
         with urllib.request.urlopen(url, timeout=30) as r:
             assert r.status == 200 and b"<html" in r.read(2000).lower()
+        servers = _children(proc.pid)
+        assert len(servers) == 1
     finally:
-        proc.terminate()
+        proc.terminate()  # SIGTERM: the CLI stops its rerun server and exits normally
         proc.wait(30)
+    assert proc.returncode == 0, err.read_text()
+    assert all(_gone(p) for p in servers)  # no orphaned rerun
 
 
 def test_bundle_missing_an_episode_and_scenes(tmp_path, bundles):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -34,6 +35,8 @@ def view(
     seed: Annotated[int, typer.Option(help="seed of UMAP / t-SNE")] = 0,
     grpc_port: Annotated[int, typer.Option(help="--serve/--spawn: gRPC port")] = 9876,
     web_port: Annotated[int, typer.Option(help="--serve: web viewer port")] = 9090,
+    bind: Annotated[Optional[str], typer.Option(
+        help="--serve: address to listen on (default 127.0.0.1; 0.0.0.0 = every interface)")] = None,
 ) -> None:
     """Show embedding bundles in Rerun: 3-D embedding clouds coloured by task phase / scene
     family / episode, trajectories, camera frames, states and metrics on one time cursor."""
@@ -41,6 +44,18 @@ def view(
     if len(modes) != 1:
         raise RsclvizError("view: choose exactly one of --save FILE.rrd, --serve or --spawn"
                            + (f" (got {' and '.join(modes)})" if modes else ""))
+    if bind is not None and not serve:
+        raise RsclvizError("--bind: only with --serve")
+    if serve:  # ports and address before any work
+        from rsclviz.viz.serve import check_serve
+
+        try:
+            bind = check_serve(grpc_port, web_port, "127.0.0.1" if bind is None else bind)
+        except RsclvizError as e:
+            names, _, rest = str(e).partition(": ")  # the parameters it names -> their flags
+            flags = {"grpc_port": "--grpc-port", "web_port": "--web-port", "bind": "--bind"}
+            raise RsclvizError(re.sub(r"\w+", lambda m: flags.get(m[0], m[0]), names)
+                               + ": " + rest) from None
     if save is not None and save.suffix != ".rrd":
         raise RsclvizError(f"{save}: the recording file must end in .rrd")
     from rsclviz.viz.projection import METHODS
@@ -87,7 +102,7 @@ def view(
         typer.echo(f"wrote {save}: {vd.n_samples} samples, {len(vd.views)} bundle(s), "
                    f"{len(vd.cameras)} camera(s), {size:.1f} MB; open it with: rerun {save}")
     elif serve:
-        viewer.serve_recording(vd, grpc_port=grpc_port, web_port=web_port, echo=typer.echo)
+        viewer.serve_recording(vd, grpc_port=grpc_port, web_port=web_port, bind=bind, echo=typer.echo)
     else:
         viewer.spawn_recording(vd, port=grpc_port)
         typer.echo(f"sent {vd.n_samples} samples to the Rerun viewer")

@@ -3,8 +3,10 @@
 rsclviz runs beside lerobot 0.4.x, which pins `rerun-sdk>=0.24,<0.27`, and on current releases
 (tests pass on 0.24, 0.26 and 0.41). Everything else it uses (RecordingStream, send_columns /
 TimeColumn, Scalars / SeriesLines, EncodedImage, AnnotationContext, the blueprint containers and
-views, spawn, serve_web_viewer) is called the same way across that range. On 0.24 .. 0.26 the
-layout loses two touches: the 3-D views' initial eye and (before 0.26) the time panel's timeline.
+views, spawn) is called the same way across that range. On 0.24 .. 0.26 the layout loses two
+touches: the 3-D views' initial eye and (before 0.26) the time panel's timeline. `serve_grpc` /
+`serve_web_viewer` take no bind address anywhere in the range (both listen on 0.0.0.0), so
+`--serve` runs the bundled CLI instead (`rsclviz.viz.serve`).
 """
 
 from __future__ import annotations
@@ -17,20 +19,18 @@ import rerun as rr
 RERUN_VERSION: tuple[int, int] = tuple(int(x) for x in rr.__version__.split(".")[:2])  # type: ignore[assignment]
 
 
-def serve_grpc(rec: Any, grpc_port: int, blueprint: Any) -> str:
-    """Start the gRPC server of the RecordingStream `rec` on `grpc_port`, with `blueprint` as the
-    layout of every viewer that connects; returns the server's URI.
+def connect_grpc(rec: Any, uri: str) -> None:
+    """Stream the RecordingStream `rec` to the gRPC server at `uri`.
 
-    rerun-sdk < 0.41: `serve_grpc(default_blueprint=...)` now and then never returns (measured:
-    3 of 12 starts on 0.24, 7 of 12 on 0.26, 2 of 12 on 0.27; 0 of 12 on 0.41, or without a
-    default blueprint; 0.28 .. 0.40 untested). There the blueprint goes into the stream instead,
-    made active (as `--save`/`--spawn` do); the server replays it to each viewer that connects.
+    rerun-sdk 0.24 (`connect_grpc(flush_timeout_sec=2.0)`; gone by 0.26) may drop data that a
+    flush cannot send within that time; there a flush waits as long as it takes.
     """
-    if RERUN_VERSION < (0, 41):
-        uri = rec.serve_grpc(grpc_port=grpc_port)
-        rec.send_blueprint(blueprint, make_active=True, make_default=True)
-        return uri
-    return rec.serve_grpc(grpc_port=grpc_port, default_blueprint=blueprint)
+    import inspect
+
+    if "flush_timeout_sec" in inspect.signature(rec.connect_grpc).parameters:
+        rec.connect_grpc(uri, flush_timeout_sec=None)
+    else:
+        rec.connect_grpc(uri)
 
 
 def time_panel(state: str, timeline: str) -> Any:

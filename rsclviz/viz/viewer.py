@@ -35,7 +35,6 @@ import json
 import os
 import re
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -576,39 +575,39 @@ def save_recording(data: ViewData, path: str | os.PathLike) -> Path:
 
 
 def serve_recording(data: ViewData, grpc_port: int = 9876, web_port: int = 9090,
-                    host: str = "127.0.0.1", wait: bool = True,
-                    echo: Callable[[str], None] = print) -> str:
-    """Serve the recording over gRPC plus a web viewer; prints and returns the URL to open (no
-    browser is started). With `wait`, blocks until Ctrl-C."""
+                    bind: str = "127.0.0.1", wait: bool = True,
+                    echo: Callable[[str], None] = print, server_memory_limit: str = "1GiB") -> Any:
+    """Serve the recording over gRPC plus a web viewer, both on `bind` (loopback by default; any
+    other address prints a one-line warning on stderr), and print the URL to open (no browser is
+    started). Returns the server's handle (`rsclviz.viz.serve.RerunServer`: `.url`, `.stop()`,
+    a context manager). With `wait`, blocks until Ctrl-C / SIGTERM, then stops the server."""
     from urllib.parse import quote
 
-    import rerun as rr
+    from rsclviz.viz.rerun_compat import connect_grpc
+    from rsclviz.viz.serve import exposure_warning, start_server, tunnel_hint
 
-    from rsclviz.viz.rerun_compat import serve_grpc
-
-    rec = _stream()
+    server = start_server(grpc_port, web_port, bind, server_memory_limit=server_memory_limit)
     try:
-        uri = serve_grpc(rec, grpc_port, blueprint(data))
-    except Exception as e:  # e.g. the port is taken
-        raise RsclvizError(f"--serve: cannot start the gRPC server on port {grpc_port} ({e})") from None
-    log_view(rec, data)
-    rec.flush()
-    try:
-        rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
-    except Exception as e:
-        raise RsclvizError(f"--serve: cannot start the web viewer on port {web_port} ({e})") from None
-    url = f"http://{host}:{web_port}/?url={quote(uri, safe='')}"
-    echo(f"serving {data.n_samples} samples: open {url}")
-    echo(f"(native viewer: rerun {uri}; Ctrl-C to stop)")
+        warning = exposure_warning(server.bind, grpc_port, web_port)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
+        rec = _stream()
+        connect_grpc(rec, server.uri)
+        _send_all(rec, data)
+        host = f"[{server.url_host}]" if ":" in server.url_host else server.url_host
+        uri = f"rerun+http://{host}:{grpc_port}/proxy"
+        server.url = f"http://{host}:{web_port}/?url={quote(uri, safe='')}"
+        echo(f"serving {data.n_samples} samples: open {server.url}")
+        tunnel = tunnel_hint(server.bind, grpc_port, web_port)
+        if tunnel:
+            echo(f"(from another machine, tunnel both ports first: {tunnel})")
+        echo(f"(native viewer: rerun {uri}; Ctrl-C to stop)")
+    except BaseException:
+        server.stop()
+        raise
     if wait:
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            rec.disconnect()
-    return url
+        server.wait()
+    return server
 
 
 def has_display() -> bool:
