@@ -3,8 +3,8 @@ object's position (reach target, pick-place cube and target, door handle) from f
 episodes of the dataset, which neither the backbone nor the read-out saw.
 
 Protocol: the read-out (ridge on standardised features, strength chosen by GroupKFold over
-rollouts) is fit on annotated frames of fresh expert rollouts (`rsclviz.sim.annotated`, a seed
-of their own: not the backbone's pre-training renders), in the dataset's cameras, tasks and
+scenes) is fit on annotated frames of fresh scenes (`rsclviz.sim.annotated`, a seed of their
+own: not the backbone's pre-training renders), in the dataset's cameras, tasks and
 scene families, and evaluated on every `--stride`-th frame of the dataset's episodes against the
 objects' current positions (the cube's from `observation.environment_state`, the handle's from
 the door angle). Reported: RMSE in cm, next to the RMSE of predicting the fit set's mean
@@ -78,16 +78,16 @@ def episode_frames(ds, cameras, stride: int):
     return np.concatenate(ims), texts, np.concatenate(ys), np.concatenate(ms), np.concatenate(eps)
 
 
-def fit_frames(ds, cameras, rollouts: int, seed: int):
-    """Annotated frames of `rollouts` fresh rollouts in the dataset's tasks and families."""
+def fit_frames(ds, cameras, scenes: int, seed: int):
+    """Annotated frames of `scenes` fresh scenes in the dataset's tasks and families."""
     from rsclviz.sim.annotated import annotated_frames
     from rsclviz.sim.tasks import get_task
     from rsclviz.train.pretrain import _dataset_scenes
 
     tasks, fams = _dataset_scenes(ds)
     size = int(ds.camera_resolution(cameras[0])[0])
-    fr = annotated_frames(rollouts, cameras=cameras, image_size=size, tasks=tasks, families=fams, seed=seed)
-    task_of = np.array([tasks[k % len(tasks)] for k in range(rollouts)])[fr.episode]
+    fr = annotated_frames(scenes, cameras=cameras, image_size=size, tasks=tasks, families=fams, seed=seed)
+    task_of = np.array([tasks[k % len(tasks)] for k in range(scenes)])[fr.episode]
     return fr, [get_task(t).instruction for t in task_of]
 
 
@@ -156,7 +156,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="training seed of the pipeline's models")
     ap.add_argument("--backbone", type=Path, help="probe this backbone on --data instead of a pipeline run")
     ap.add_argument("--data", type=Path, help="dataset for --backbone")
-    ap.add_argument("--rollouts", type=int, default=240, help="annotated rollouts the read-out is fit on")
+    ap.add_argument("--scenes", type=int, default=600, help="annotated scenes the read-out is fit on")
     ap.add_argument("--stride", type=int, default=4, help="every STRIDE-th frame of the dataset's episodes")
     ap.add_argument("--name", default="object_probe", help="output file stem")
     args = ap.parse_args()
@@ -165,7 +165,7 @@ def main() -> None:
     bb_dir = args.backbone or args.run / "backbone"
     ds = open_dataset(args.data or args.run / "data")
     bb = load_backbone(bb_dir)
-    fr, fit_texts = fit_frames(ds, bb.cameras, args.rollouts, seed=10_000 + bb.cfg.seed)
+    fr, fit_texts = fit_frames(ds, bb.cameras, args.scenes, seed=10_000 + bb.cfg.seed)
     ims, texts, y_e, m_e, ep = episode_frames(ds, bb.cameras, args.stride)
     tok_f, tok_e = backbone_tokens(bb, fr.images, fit_texts), backbone_tokens(bb, ims, texts)
     reps_fit = {"pre-trained backbone, all tokens": tok_f.reshape(len(tok_f), -1)}
@@ -186,7 +186,7 @@ def main() -> None:
     header, rows = probe_table({k: v.astype(np.float64) for k, v in reps_fit.items()},
                                {k: v.astype(np.float64) for k, v in reps_eval.items()},
                                (fr.labels, fr.mask, fr.episode), (y_e, m_e), heads)
-    notes = [f"read-out fit on {len(fr)} annotated frames of {args.rollouts} fresh rollouts (seed "
+    notes = [f"read-out fit on {len(fr)} annotated frames of {args.scenes} fresh scenes (seed "
              f"{10_000 + bb.cfg.seed}), evaluated on {len(y_e)} frames (every {args.stride}th) of "
              f"{len(np.unique(ep))} dataset episodes; in brackets: predicting the fit set's mean",
              f"backbone {bb_dir} (objective {getattr(bb.cfg, 'objective', 'simclr')}), dataset {ds.root}",

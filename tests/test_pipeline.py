@@ -56,7 +56,7 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     for script, extra in (("knn_phase_table.py", []), ("representation_table.py", []),
                           ("cknna_figure.py", []), ("tsne_figure.py", ["--method", "pca"]),
                           ("ablation_augmentation.py", ["--steps", "2"]),
-                          ("object_probe.py", ["--rollouts", "6", "--stride", "8"])):
+                          ("object_probe.py", ["--scenes", "6", "--stride", "8"])):
         r = subprocess.run([sys.executable, str(root / "analyses" / script), "--run", str(ref),
                             "--out", str(tmp_path / "analyses"), *extra],
                            capture_output=True, text=True, env=env, timeout=300)

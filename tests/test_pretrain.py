@@ -44,16 +44,16 @@ def test_object_labels_agree_with_where_the_expert_holds_the_gripper(task, obj, 
 
 
 def test_annotated_frames_are_deterministic_and_outside_every_dataset_seed():
-    a = annotated_frames(3, image_size=16, every=20, workers=1)
-    b = annotated_frames(3, image_size=16, every=20, workers=2)
+    a = annotated_frames(3, image_size=16, per_scene=3, bank_rollouts=1, workers=1)
+    b = annotated_frames(3, image_size=16, per_scene=3, bank_rollouts=1, workers=2)  # 3 jobs
     assert np.array_equal(a.images, b.images) and np.array_equal(a.labels, b.labels)
     assert a.images.shape[1:] == (3, 16, 16, 3) and a.labels.shape[1] == LABEL_DIM == a.mask.shape[1]
     assert sorted(set(a.episode)) == [0, 1, 2] and set(a.family) <= {0, 1, 2, 3}
-    # one task per rollout, round-robin: reach, pick_place, open_door
+    # one task per scene, round-robin: reach, pick_place, open_door
     assert [tuple(a.mask[a.episode == k][0].nonzero()[0]) for k in range(3)] == [(0, 1, 2), (3, 4, 5, 6, 7), (8, 9, 10)]
     # generated datasets draw 32-bit physics seeds
     assert max(episode_seed(s, i) for s in range(3) for i in range(200)) < SEED_BASE
-    with pytest.raises(RsclvizError, match="n_episodes >= 1"):
+    with pytest.raises(RsclvizError, match="need n_scenes"):
         annotated_frames(0)
 
 
@@ -72,12 +72,12 @@ def test_grounding_backbone_learns_object_positions_and_keeps_its_head(tmp_path)
     from rsclviz.train.pretrain import HEAD, image_features, load_head, pretrain_backbone
 
     data = _generated(tmp_path)
-    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=150, batch_size=32, rollouts=6,
+    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=150, batch_size=32, scenes=6,
                           objective="grounding", workers=1, progress=False)
     assert s["objective"] == "grounding" and s["tasks"] == ["open_door", "pick_place", "reach"]
     assert s["final_loss"] < 0.6 * s["first_loss"]   # normalized MSE of the positions
     meta = json.loads((tmp_path / "bb" / "backbone.json").read_text())
-    assert meta["config"]["objective"] == "grounding" and meta["config"]["rollouts"] == 6
+    assert meta["config"]["objective"] == "grounding" and meta["config"]["scenes"] == 6
     bb = load_backbone(tmp_path / "bb")
     head, mean, scale = load_head(tmp_path / "bb" / HEAD)
     # the saved head reads the saved (frozen) trunk's image tokens

@@ -21,8 +21,8 @@ def pretrain_backbone_cmd(
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
     threads: Annotated[int, typer.Option(help="torch threads")] = 1,
     objective: Annotated[str, typer.Option(help="simclr (the dataset's frames) or grounding (annotated "
-                                                "renders of fresh rollouts: object positions)")] = "simclr",
-    rollouts: Annotated[Optional[int], typer.Option(help="grounding: rollouts to render (default: the size's)")] = None,
+                                                "renders of fresh scenes: object positions)")] = "simclr",
+    scenes: Annotated[Optional[int], typer.Option(help="grounding: annotated scenes to render (default: the size's)")] = None,
     workers: Annotated[int, typer.Option(help="grounding: render processes")] = 2,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
@@ -33,7 +33,7 @@ def pretrain_backbone_cmd(
     if (out / META).exists():
         raise RsclvizError(f"{out}: a backbone already exists there")
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
-                                threads=threads, objective=objective, rollouts=rollouts, workers=workers)
+                                threads=threads, objective=objective, scenes=scenes, workers=workers)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

@@ -52,7 +52,7 @@ class BackboneConfig:
     cameras: list[str] = field(default_factory=list)  # view order (set from the dataset)
     # pre-training (rsclviz.train.pretrain): "simclr" or "grounding"
     objective: str = "simclr"
-    rollouts: int = 400         # grounding: annotated expert rollouts rendered
+    scenes: int = 1500          # grounding: annotated scenes rendered (4 frames each)
     proj_dim: int = 64          # simclr
     temperature: float = 0.2
     steps: int = 200
@@ -64,7 +64,7 @@ class BackboneConfig:
     def for_size(cls, size: str, **kw: Any) -> "BackboneConfig":
         if size == "tiny":
             base = dict(size="tiny", d=16, image_size=32, grid=2, channels=(8, 16), text_tokens=4,
-                        vocab_buckets=256, proj_dim=16, steps=5, batch_size=16, rollouts=6)
+                        vocab_buckets=256, proj_dim=16, steps=5, batch_size=16, scenes=6)
         elif size == "small":
             base = dict(size="small")
             if kw.get("objective") == "grounding":  # measured (issue 11): 1500 steps of 64, lr 2e-3

@@ -1,12 +1,13 @@
 """Annotated frames for grounding pre-training: what a VLM's grounding data is to the paper's backbone.
 
-Camera frames of fresh scripted-expert rollouts (seeds and scene variants no generated dataset
-uses), each labelled with the world positions of the task objects in view. No robot state or
-action is stored: the labels are object positions only, the arm is in the picture as in any
-photo of a robot scene. Half of the frames are drawn with the arm's joints perturbed (render
-only, no physics) so that where the arm is does not tell where the object is.
+Camera frames of fresh scenes (layouts, seeds and scene variants no generated dataset uses), the
+arm in poses of scripted-expert rollouts, each frame labelled with the world positions of the
+task objects. No robot state or action is stored: the labels are object positions only, the
+arm is in the picture as in any photo of a robot scene. Half of the frames are drawn with the
+arm's joints perturbed (render only, no physics) so that where the arm is does not tell where
+the object is.
 
-    frames = annotated_frames(400, cameras=("left_shoulder", "right_shoulder", "wrist"))
+    frames = annotated_frames(1500, cameras=("left_shoulder", "right_shoulder", "wrist"))
     frames.images    # uint8 [M, V, H, W, 3]
     frames.labels    # float32 [M, LABEL_DIM] object positions (m, world); 0 where masked
     frames.mask      # float32 [M, LABEL_DIM] 1 where the frame's task has that object
@@ -78,7 +79,7 @@ class AnnotatedFrames:
     images: np.ndarray      # uint8 [M, V, H, W, 3], views in `cameras` order
     labels: np.ndarray      # float32 [M, LABEL_DIM]
     mask: np.ndarray        # float32 [M, LABEL_DIM]
-    episode: np.ndarray     # int64 [M]: index of the rollout (0..n_episodes-1)
+    episode: np.ndarray     # int64 [M]: index of the scene (0..n_scenes-1), one layout each
     family: np.ndarray      # int64 [M]
     cameras: tuple[str, ...]
 
@@ -87,72 +88,107 @@ class AnnotatedFrames:
 
 
 @dataclass(frozen=True)
-class _Job:
+class _Pose:
+    """One frame of a bank rollout: arm and fingers, environment state, and whether the task's
+    object has left its initial pose yet (then it is where the arm put it)."""
+    joints: np.ndarray      # [9]
+    env_state: np.ndarray   # [8]
+    moved: bool
+
+
+def pose_bank(task: str, rollouts: int, seed: int) -> list[_Pose]:
+    """Every frame of `rollouts` simulated expert rollouts of `task` (seeds no dataset uses)."""
+    from rsclviz.sim.rollout import simulate
+
+    seeds = np.random.SeedSequence([int(seed), 0xBA4C, TASKS.index(task)]).generate_state(rollouts, np.uint32)
+    out = []
+    for s in seeds:
+        f = simulate(task, SEED_BASE + int(s)).features
+        env = f["observation.environment_state"]
+        moved = np.abs(env - env[0]).max(1) > 1e-4
+        out += [_Pose(j, e, bool(m)) for j, e, m in zip(f["observation.joints"], env, moved)]
+    return out
+
+
+@dataclass(frozen=True)
+class _Scene:
     index: int
     task: str
     family: int
     seed: int
     variant: int
-    every: int
-    arm_noise: float
-    image_size: int
-    cameras: tuple[str, ...]
 
 
-def _episode(job: _Job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One rollout's sampled frames: images [F, V, H, W, 3], labels [F, LABEL_DIM], mask [LABEL_DIM]."""
-    from rsclviz.sim.rollout import simulate
+def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, int, tuple[str, ...]]):
+    """Frames of each scene: its own layout (objects at their initial pose unless a bank pose has
+    moved them), the arm from random bank poses of its task, half of them perturbed."""
+    from rsclviz.sim.env import layout_rng
     from rsclviz.sim.scene_view import SceneView
+    from rsclviz.sim.tasks import get_task
 
-    traj = simulate(job.task, job.seed)
-    rng = np.random.default_rng([job.seed, 0xA11])
-    T = len(traj.features["action"])
-    rows = np.arange(int(rng.integers(job.every)), T, job.every)
-    joints = traj.features["observation.joints"][rows].astype(np.float64)
-    perturb = rng.random(len(rows)) < 0.5
-    joints[perturb, :arm.N_ARM] += rng.uniform(-1, 1, (int(perturb.sum()), arm.N_ARM)) * job.arm_noise
-    env_state = traj.features["observation.environment_state"][rows]
-    view = SceneView(job.task, traj.layout, job.family, job.variant, image_size=job.image_size, cameras=job.cameras)
-    try:
-        ims = view.render_trajectory(joints, env_state)
-    finally:
-        view.close()
-    labels, mask = object_labels(job.task, traj.layout, env_state)
-    return np.stack([ims[c] for c in job.cameras], 1), labels, mask
+    scenes, bank, per_scene, arm_noise, image_size, cameras = job
+    out = []
+    for sc in scenes:
+        rng = np.random.default_rng([sc.seed, 0xA11])
+        task = get_task(sc.task)
+        layout = task.sample_layout(layout_rng(sc.task, sc.seed))
+        own = task.initial_env_state(layout)
+        poses = [bank[sc.task][i] for i in rng.integers(len(bank[sc.task]), size=per_scene)]
+        joints = np.stack([p.joints for p in poses]).astype(np.float64)
+        env_state = np.stack([p.env_state if p.moved else own for p in poses]).astype(np.float64)
+        perturb = rng.random(per_scene) < 0.5
+        joints[perturb, :arm.N_ARM] += rng.uniform(-1, 1, (int(perturb.sum()), arm.N_ARM)) * arm_noise
+        view = SceneView(sc.task, layout, sc.family, sc.variant, image_size=image_size, cameras=cameras)
+        try:
+            ims = view.render_trajectory(joints, env_state)
+        finally:
+            view.close()
+        labels, mask = object_labels(sc.task, layout, env_state.astype(np.float32))
+        out.append((np.stack([ims[c] for c in cameras], 1), labels, mask))
+    return out
 
 
-def annotated_frames(n_episodes: int, *, cameras: Sequence[str] = CAMERAS, image_size: int = 96,
+def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_size: int = 96,
                      tasks: Sequence[str] = TASKS, families: Sequence[int] = tuple(range(N_FAMILIES)),
-                     every: int = 6, arm_noise: float = 0.35, seed: int = 0, workers: int = 2) -> AnnotatedFrames:
-    """Every `every`-th frame (random phase) of `n_episodes` expert rollouts, tasks and families
-    round-robin, each in a scene variant of its own; half the frames with each arm joint moved by
-    up to `arm_noise` rad. Deterministic in the arguments (not in `workers`)."""
-    if n_episodes < 1 or every < 1 or image_size < 8 or arm_noise < 0 or workers < 1:
-        raise RsclvizError(f"annotated frames: need n_episodes >= 1, every >= 1, image_size >= 8, "
-                           f"arm_noise >= 0, workers >= 1 (got {n_episodes}, {every}, {image_size}, "
-                           f"{arm_noise}, {workers})")
+                     per_scene: int = 4, bank_rollouts: int = 24, arm_noise: float = 0.35, seed: int = 0,
+                     workers: int = 2) -> AnnotatedFrames:
+    """`per_scene` frames of each of `n_scenes` scenes (tasks and families round-robin, a layout
+    and scene variant each). Diversity of object positions is what a position read-out needs
+    (measured: 400 rollouts x every 6th frame left the reach target at the mean's error), and a
+    rollout costs ~25 frames' rendering in physics, so the arm poses come from a bank of
+    `bank_rollouts` simulated expert rollouts per task, reused across scenes: a scene's objects
+    are at their own initial pose, or where the bank pose's arm has moved them (grasped cube,
+    opened door). Deterministic in the arguments (not in `workers`)."""
+    if n_scenes < 1 or per_scene < 1 or bank_rollouts < 1 or image_size < 8 or arm_noise < 0 or workers < 1:
+        raise RsclvizError(f"annotated frames: need n_scenes, per_scene, bank_rollouts, workers >= 1, "
+                           f"image_size >= 8, arm_noise >= 0 (got {n_scenes}, {per_scene}, {bank_rollouts}, "
+                           f"{workers}, {image_size}, {arm_noise})")
     bad = [t for t in tasks if t not in TASKS]
     if bad or not tasks or not families:
         raise RsclvizError(f"annotated frames: tasks must be some of {', '.join(TASKS)} and families non-empty")
-    seeds = np.random.SeedSequence([int(seed), 0x6A0D]).generate_state(n_episodes, np.uint32)
-    jobs = [_Job(k, tasks[k % len(tasks)], int(families[(k // len(tasks)) % len(families)]),
-                 SEED_BASE + int(s), VARIANT_BASE + (int(seed) * 100_003 + k) % 0x0FFF_FFFF, every,
-                 float(arm_noise), int(image_size), tuple(cameras))
-            for k, s in enumerate(seeds)]
-    if workers == 1 or n_episodes == 1:
-        parts = [_episode(j) for j in jobs]
+    bank = {t: pose_bank(t, bank_rollouts, seed) for t in tasks}
+    seeds = np.random.SeedSequence([int(seed), 0x6A0D]).generate_state(n_scenes, np.uint32)
+    scenes = [_Scene(k, tasks[k % len(tasks)], int(families[(k // len(tasks)) % len(families)]),
+                     SEED_BASE + int(s), VARIANT_BASE + (int(seed) * 100_003 + k) % 0x0FFF_FFFF)
+              for k, s in enumerate(seeds)]
+    size = max(1, min(50, -(-n_scenes // (4 * workers))))   # >= 4 jobs per worker, <= 50 scenes each
+    chunks = [scenes[i:i + size] for i in range(0, n_scenes, size)]
+    jobs = [(c, {t: bank[t] for t in {sc.task for sc in c}}, per_scene, float(arm_noise), int(image_size),
+             tuple(cameras)) for c in chunks]
+    if workers == 1 or len(jobs) == 1:
+        parts = [r for j in jobs for r in _render_scenes(j)]
     else:
-        from rsclviz.sim.generate import _init_worker, _worker_env
         import os
 
-        with _worker_env(), ProcessPoolExecutor(min(workers, n_episodes), mp_context=mp.get_context("spawn"),
+        from rsclviz.sim.generate import _init_worker, _worker_env
+
+        with _worker_env(), ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                                 initializer=_init_worker, initargs=(os.getpid(),)) as pool:
-            parts = list(pool.map(_episode, jobs, chunksize=max(1, n_episodes // (8 * workers))))
-    n = [len(p[1]) for p in parts]
+            parts = [r for rs in pool.map(_render_scenes, jobs) for r in rs]
     return AnnotatedFrames(
         images=np.concatenate([p[0] for p in parts]),
         labels=np.concatenate([p[1] for p in parts]),
-        mask=np.concatenate([np.broadcast_to(p[2], (k, LABEL_DIM)) for p, k in zip(parts, n)]).astype(np.float32),
-        episode=np.repeat(np.arange(n_episodes), n),
-        family=np.repeat([j.family for j in jobs], n),
+        mask=np.concatenate([np.broadcast_to(p[2], (per_scene, LABEL_DIM)) for p in parts]).astype(np.float32),
+        episode=np.repeat(np.arange(n_scenes), per_scene),
+        family=np.repeat([sc.family for sc in scenes], per_scene),
         cameras=tuple(cameras))

@@ -5,8 +5,8 @@
   colour and position of the task objects (measured: a ridge probe of the reach target from
   its tokens does no better than the mean position).
 - `grounding`: the way VLMs learn where things are: separately rendered, annotated frames
-  (`rsclviz.sim.annotated`: fresh expert rollouts in the dataset's cameras and scene families,
-  seeds and variants no dataset uses) and a linear head on the flattened image tokens that
+  (`rsclviz.sim.annotated`: fresh scenes in the dataset's cameras, tasks and scene families, the
+  arm in expert-rollout poses; layouts and variants no dataset uses) and a linear head on the flattened image tokens that
   regresses each task object's world position (masked MSE). Linear, so that the positions are
   linear in the frozen tokens, as a probe or the adapter reads them. The head is saved next to
   the backbone (`grounding_head.safetensors`) so the tokens' object read-out can be checked.
@@ -34,19 +34,19 @@ from rsclviz.model.backbone import Backbone, BackboneConfig, preprocess, save_ba
 OBJECTIVES = ("simclr", "grounding")
 HEAD = "grounding_head.safetensors"
 LABEL_SCALE = 0.1   # m: positions are regressed as (y - mean) / LABEL_SCALE
-VAL_FRACTION = 0.1  # of the rollouts, held out to report the head's error
+VAL_FRACTION = 0.1  # of the scenes, held out to report the head's error
 
 
 def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str = "small",
                       steps: int | None = None, batch_size: int | None = None, seed: int = 0,
                       frame_stride: int = 1, progress: bool = True, threads: int = 1,
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
-                      rollouts: int | None = None, workers: int = 2) -> dict[str, Any]:
+                      scenes: int | None = None, workers: int = 2) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
     every camera, the stride raised (and reported) until they fit in `max_frame_bytes`.
-    grounding: on annotated frames of `rollouts` fresh expert rollouts (default: the size's
+    grounding: on annotated frames of `scenes` fresh scenes (default: the size's
     preset) in the dataset's scene families and tasks, rendered with `workers` processes at the
     dataset's resolution; the dataset's own frames are not used.
     `threads`: torch threads (1: steadier than 2 on a shared 2-core machine)."""
@@ -62,8 +62,8 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
         kw["steps"] = steps
     if batch_size is not None:
         kw["batch_size"] = batch_size
-    if rollouts is not None:
-        kw["rollouts"] = rollouts
+    if scenes is not None:
+        kw["scenes"] = scenes
     cfg = BackboneConfig.for_size(size, **kw)
     torch.manual_seed(seed)
     torch.set_flush_denormal(True)   # see rsclviz.train.trainer.train; reset below
@@ -273,7 +273,7 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
     if len(res) != 1 or len(set(next(iter(res)))) != 1:
         raise RsclvizError(f"{ds.root}: grounding renders square views of one resolution; cameras have {sorted(res)}")
     t_render = time.perf_counter()
-    fr = annotated_frames(cfg.rollouts, cameras=cfg.cameras, image_size=int(next(iter(res))[0]),
+    fr = annotated_frames(cfg.scenes, cameras=cfg.cameras, image_size=int(next(iter(res))[0]),
                           tasks=tasks, families=fams, seed=seed, workers=workers)
     t_render = time.perf_counter() - t_render
     n, v = fr.images.shape[:2]
@@ -281,7 +281,7 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
     x = torch.cat([((preprocess(torch.from_numpy(fr.images[i:i + 256].reshape(-1, *fr.images.shape[2:])),
                                 cfg.image_size) + 1) * 127.5).round().to(torch.uint8)
                    for i in range(0, n, 256)]).reshape(n, v, 3, cfg.image_size, cfg.image_size)
-    val = fr.episode >= round(cfg.rollouts * (1 - VAL_FRACTION))
+    val = fr.episode >= round(cfg.scenes * (1 - VAL_FRACTION))
     if val.all() or not val.any():
         val = np.zeros(n, bool)
     tr = np.flatnonzero(~val)
@@ -315,7 +315,7 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
                 bar.update(task, advance=1, info=f"loss {float(loss.detach()):.4f}")
     elapsed = time.perf_counter() - t0
     errors = {}
-    if val.any():  # the head on held-out rollouts: RMSE per object (cm), and predicting the mean
+    if val.any():  # the head on held-out scenes: RMSE per object (cm), and predicting the mean
         vi = np.flatnonzero(val)
         model.eval()
         with torch.no_grad():
@@ -329,8 +329,8 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
                 rms = lambda e: round(100 * float(e.pow(2).sum(1).mean().sqrt()), 2)  # noqa: E731
                 errors[name] = {"head_cm": rms(pv[rows][:, sl] - yy), "mean_cm": rms(yy - mu[sl])}
     summary = _finish(model, out, log, elapsed, ds,
-                      {"rollouts": cfg.rollouts, "frames": int(n), "tasks": tasks, "families": fams,
-                       "render_s": round(t_render, 1), "heldout_rollouts": int(len(np.unique(fr.episode[val]))),
+                      {"scenes": cfg.scenes, "frames": int(n), "tasks": tasks, "families": fams,
+                       "render_s": round(t_render, 1), "heldout_scenes": int(len(np.unique(fr.episode[val]))),
                        "heldout_error": errors})
     save_head(head, mu, Path(out) / HEAD)
     return summary
