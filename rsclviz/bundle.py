@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import atomic_path, load_array_file
+from rsclviz.io import atomic_path, read_npz
 
 REQUIRED = ("embeddings", "states", "episode", "frame")
 OPTIONAL = ("scene", "task", "group", "meta")
@@ -112,6 +112,8 @@ class Bundle:
                 meta = json.loads(meta) if meta else {}
             except json.JSONDecodeError as e:
                 raise RsclvizError(f"{src}key 'meta': not valid JSON ({e.msg})") from None
+            except RecursionError:
+                raise RsclvizError(f"{src}key 'meta': JSON nested too deeply") from None
         if not isinstance(meta, dict):
             raise RsclvizError(f"{src}key 'meta': expected a JSON object, got {type(meta).__name__}")
         for k, v in (("embeddings", emb), ("states", states), ("episode", episode), ("frame", frame),
@@ -179,27 +181,47 @@ class Bundle:
         """Load and validate a bundle; any problem raises RsclvizError naming the key."""
         path = Path(path)
         src = str(path)
-        z = load_array_file(path, ".npz")
-        if not hasattr(z, "files"):
-            raise RsclvizError(f"{src}: not an .npz archive (a single .npy array?)")
-        with z:
-            files = list(z.files)
-            unknown = sorted(set(files) - set(KEYS))
-            if unknown:
-                raise RsclvizError(f"{src}: unknown key(s) {unknown}; allowed: {list(KEYS)}")
-            missing = [k for k in REQUIRED if k not in files]
-            if missing:
-                raise RsclvizError(f"{src}: missing required key(s) {missing}")
-            try:
-                arrays = {k: z[k] for k in files}
-            except ValueError as e:
-                raise RsclvizError(f"{src}: a key holds pickled objects ({e}); store plain arrays") from None
+        arrays = read_npz(path)
+        files = list(arrays)
+        unknown = sorted(set(files) - set(KEYS))
+        if unknown:
+            raise RsclvizError(f"{src}: unknown key(s) {unknown}; allowed: {list(KEYS)}")
+        missing = [k for k in REQUIRED if k not in files]
+        if missing:
+            raise RsclvizError(f"{src}: missing required key(s) {missing}")
         meta = arrays.pop("meta", None)
         if meta is not None:
             if meta.dtype.kind != "U" or meta.ndim != 0:
                 raise RsclvizError(f"{src}: key 'meta': expected a 0-d JSON string, got {meta.dtype} {meta.shape}")
             meta = str(meta)
         return cls(**arrays, meta=meta or {}, source=src)
+
+
+def parse_meta(text: str | None) -> dict:
+    """A bundle's `meta` given as JSON text or as "@FILE" (a JSON file): the object, or
+    RsclvizError naming `meta` (or the file) and what is wrong."""
+    if not text:
+        return {}
+    where = "meta"
+    if text.startswith("@"):
+        path = Path(text[1:])
+        where = str(path)
+        if not path.is_file():
+            raise RsclvizError(f"{path}: no such file (meta @FILE)" if not path.exists()
+                               else f"{path}: not a regular file (meta @FILE)")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise RsclvizError(f"{path}: cannot read meta ({getattr(e, 'strerror', None) or e})") from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise RsclvizError(f"{where}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except RecursionError:
+        raise RsclvizError(f"{where}: JSON nested too deeply") from None
+    if not isinstance(obj, dict):
+        raise RsclvizError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+    return obj
 
 
 def _check_frames(episode: np.ndarray, frame: np.ndarray, src: str) -> None:

@@ -98,25 +98,213 @@ def staged_outputs(out_dir: str | os.PathLike) -> Iterator[Path]:
     shutil.rmtree(stage, ignore_errors=True)
 
 
-def load_array_file(path: str | os.PathLike, kind: str, hint: str = ""):
-    """np.load without pickles; a missing, pickled or unreadable file raises RsclvizError.
+NPY_MAGIC = b"\x93NUMPY"
+ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")  # a zip with members / an empty zip
+MAX_DEFLATE_RATIO = 1032  # deflate cannot expand data by more than this (RFC 1951 limit)
 
-    Returns the ndarray (.npy) or NpzFile (.npz); the caller checks which one it expected.
-    `kind` names the format in messages (".npy", ".npz"), `hint` is appended (e.g. " (--states)").
-    """
+
+def array_bytes_limit() -> int:
+    """The most array data one .npy/.npz file may declare: RSCLVIZ_MAX_ARRAY_BYTES if set, else
+    this machine's physical memory (a file declaring more could never be loaded)."""
+    env = os.environ.get("RSCLVIZ_MAX_ARRAY_BYTES")
+    if env and env.strip().isdigit():
+        return int(env)
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 64 << 30
+
+
+def _size(n: int) -> str:
+    for unit, k in (("TiB", 40), ("GiB", 30), ("MiB", 20), ("KiB", 10)):
+        if n >= 1 << k:
+            return f"{n / (1 << k):.1f} {unit}"
+    return f"{n} bytes"
+
+
+def _npy_header(f, where: str) -> tuple[tuple[int, ...], Any, int]:
+    """(shape, dtype, data bytes) of the .npy stream `f`, which is left at the data.
+
+    Raises RsclvizError for a malformed header or an object dtype (readable only by unpickling)."""
+    import numpy as np
+    from numpy.lib import format as npf
+
+    from rsclviz.errors import RsclvizError
+
+    try:
+        version = npf.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = npf.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, _, dtype = npf.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"unsupported .npy format version {version}")
+    except (ValueError, SyntaxError, TypeError, EOFError, OSError, UnicodeDecodeError) as e:
+        raise RsclvizError(f"{where}: not a readable .npy array ({one_line(e)})") from None
+    if dtype.hasobject:
+        raise RsclvizError(f"{where}: holds Python objects (dtype {dtype}), which only unpickling "
+                           "could read; store plain numeric or string arrays")
+    nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize if shape else dtype.itemsize
+    return tuple(shape), dtype, nbytes
+
+
+def _check_declared(where: str, shape, dtype, nbytes: int, available: int | None) -> None:
+    from rsclviz.errors import RsclvizError
+
+    if available is not None and nbytes > available:
+        raise RsclvizError(f"{where}: truncated or corrupt: its header declares shape {shape} "
+                           f"{dtype} ({_size(nbytes)}) but only {_size(max(available, 0))} of "
+                           "data follow")
+    limit = array_bytes_limit()
+    if nbytes > limit:
+        raise RsclvizError(f"{where}: declares shape {shape} {dtype} ({_size(nbytes)}), more than "
+                           f"the limit of {_size(limit)} of array data per file (this machine's "
+                           "memory, or RSCLVIZ_MAX_ARRAY_BYTES)")
+
+
+def _file_kind(path: Path, head: bytes) -> str:
+    if head.startswith(NPY_MAGIC):
+        return "npy"
+    if head.startswith(ZIP_MAGICS):
+        return "npz"
+    return "other"
+
+
+def _not_an_array_file(path: Path, head: bytes, hint: str) -> "Exception":
+    from rsclviz.errors import RsclvizError
+
+    if not head:
+        return RsclvizError(f"{path}: empty file, not an .npy or .npz array file{hint}")
+    if head[:1] == b"\x80":
+        return RsclvizError(f"{path}: a Python pickle, which rsclviz never loads; save plain "
+                            f"arrays with numpy.save / numpy.savez{hint}")
+    return RsclvizError(f"{path}: not an .npy or .npz array file (it starts with {head[:8]!r}){hint}")
+
+
+def read_npy(path: str | os.PathLike, hint: str = ""):
+    """One .npy array, without pickles; the declared shape is checked against the file size (and
+    `array_bytes_limit()`) before anything is allocated. Any problem raises RsclvizError naming
+    the file; `hint` is appended to messages (e.g. " (--states)")."""
     import numpy as np
 
     from rsclviz.errors import RsclvizError
 
     path = Path(path)
+    head = _open_head(path, hint)
+    if _file_kind(path, head) != "npy":
+        if _file_kind(path, head) == "npz":
+            raise RsclvizError(f"{path}: an .npz archive, expected a single .npy array{hint}")
+        raise _not_an_array_file(path, head, hint)
+    try:
+        with open(path, "rb") as f:
+            shape, dtype, nbytes = _npy_header(f, f"{path}{hint}")
+            _check_declared(f"{path}{hint}", shape, dtype, nbytes, os.fstat(f.fileno()).st_size - f.tell())
+            f.seek(0)
+            return np.lib.format.read_array(f, allow_pickle=False)
+    except OSError as e:
+        raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)}){hint}") from None
+    except ValueError as e:
+        if isinstance(e, RsclvizError):
+            raise
+        raise RsclvizError(f"{path}: not a readable .npy array ({one_line(e)}){hint}") from None
+
+
+def read_npz(path: str | os.PathLike, hint: str = "") -> dict[str, Any]:
+    """All arrays of an .npz archive by key (member name without ".npy"), without pickles.
+
+    Before anything is allocated, each member's declared shape x dtype is checked against the
+    bytes the archive holds for it (and the total against `array_bytes_limit()`); a truncated
+    or CRC-damaged archive, a member that is not an .npy array or holds objects raises
+    RsclvizError naming the file and the member."""
+    import zipfile
+    import zlib
+
+    import numpy as np
+
+    from rsclviz.errors import RsclvizError
+
+    path = Path(path)
+    head = _open_head(path, hint)
+    kind = _file_kind(path, head)
+    if kind == "npy":
+        raise RsclvizError(f"{path}: a single .npy array, expected an .npz archive{hint}")
+    if kind != "npz":
+        raise _not_an_array_file(path, head, hint)
+    size = path.stat().st_size
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, NotImplementedError) as e:
+        raise RsclvizError(f"{path}: not a valid .npz (zip) archive, truncated or corrupt "
+                           f"({one_line(e)}){hint}") from None
+    out: dict[str, Any] = {}
+    with zf:
+        infos = zf.infolist()
+        total = 0
+        for info in infos:
+            where = f"{path}: member {info.filename!r}"
+            if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                raise RsclvizError(f"{where}: unsupported compression method {info.compress_type}{hint}")
+            if info.header_offset + info.compress_size > size:
+                raise RsclvizError(f"{where}: truncated (the archive ends before the member does){hint}")
+            bound = (info.compress_size if info.compress_type == zipfile.ZIP_STORED
+                     else MAX_DEFLATE_RATIO * info.compress_size + 1024)
+            if info.file_size > bound:
+                raise RsclvizError(f"{where}: corrupt (declares {_size(info.file_size)} from "
+                                   f"{_size(info.compress_size)} of stored data){hint}")
+            try:
+                with zf.open(info) as f:
+                    shape, dtype, nbytes = _npy_header(f, where)
+                    _check_declared(where, shape, dtype, nbytes, info.file_size - f.tell())
+            except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError) as e:
+                raise RsclvizError(f"{where}: damaged ({one_line(e)}){hint}") from None
+            total += nbytes
+        limit = array_bytes_limit()
+        if total > limit:
+            raise RsclvizError(f"{path}: its members declare {_size(total)} of array data, more "
+                               f"than the limit of {_size(limit)} per file (this machine's memory, "
+                               f"or RSCLVIZ_MAX_ARRAY_BYTES){hint}")
+        for info in infos:
+            where = f"{path}: member {info.filename!r}"
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            try:
+                with zf.open(info) as f:
+                    arr = np.lib.format.read_array(f, allow_pickle=False)
+                    if f.read(1):
+                        raise ValueError("trailing bytes after the array data")
+            except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError,
+                    NotImplementedError) as e:
+                raise RsclvizError(f"{where}: damaged ({one_line(e)}){hint}") from None
+            out[key] = arr
+    return out
+
+
+def _open_head(path: Path, hint: str) -> bytes:
+    from rsclviz.errors import RsclvizError
+
     if not path.exists():
         raise RsclvizError(f"{path}: no such file{hint}")
+    if not path.is_file():
+        raise RsclvizError(f"{path}: not a regular file{hint}")
     try:
-        return np.load(path, allow_pickle=False)
-    except ValueError as e:
-        raise RsclvizError(f"{path}: cannot read without unpickling ({e}); plain arrays only{hint}") from None
-    except (OSError, EOFError) as e:
-        raise RsclvizError(f"{path}: not a readable {kind} file ({e}){hint}") from None
+        with open(path, "rb") as f:
+            return f.read(16)
+    except OSError as e:
+        raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)}){hint}") from None
+
+
+def load_array_file(path: str | os.PathLike, kind: str, hint: str = ""):
+    """An .npy array (ndarray) or .npz archive (dict of arrays), by the file's contents, read with
+    `read_npy` / `read_npz` (no pickles, sizes bounded); problems raise RsclvizError. `kind`
+    (".npy", ".npz") is the format the caller expects, `hint` is appended to messages."""
+    path = Path(path)
+    head = _open_head(path, hint)
+    return read_npz(path, hint) if _file_kind(path, head) == "npz" else read_npy(path, hint)
+
+
+def one_line(e: BaseException | str) -> str:
+    """An exception's message (or a text) on one line: whitespace runs, newlines included, become
+    one space (third-party messages, e.g. pyarrow's, span several lines)."""
+    return " ".join(str(e).split())
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

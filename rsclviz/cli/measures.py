@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 
-from rsclviz.bundle import Bundle
+from rsclviz.bundle import Bundle, parse_meta
 from rsclviz.cli.app import app, bundle_app
 from rsclviz.errors import RsclvizError
 from rsclviz.io import load_array_file
@@ -52,15 +52,7 @@ def bundle_from_arrays(
     for key, path in (("scene", scene), ("task", task), ("group", group)):
         if path is not None:
             arrays[key] = _load_npy(path, key)
-    meta_obj: dict = {}
-    if meta:
-        text = Path(meta[1:]).read_text() if meta.startswith("@") else meta
-        try:
-            meta_obj = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise RsclvizError(f"--meta: not valid JSON ({e.msg})") from None
-        if not isinstance(meta_obj, dict):
-            raise RsclvizError("--meta: expected a JSON object")
+    meta_obj = parse_meta(meta)
     meta_obj.setdefault("source", "arrays")
     if name:
         meta_obj["name"] = name

@@ -26,9 +26,15 @@ from rsclviz.datasets.layout import (
     TASKS_PATH,
     V2_EPISODES_PATH,
     V2_TASKS_PATH,
+    inside_root,
     read_jsonl,
 )
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
+
+# what pyarrow raises for a damaged file: ArrowException subclasses (ArrowInvalid is a ValueError,
+# ArrowIOError an OSError, ArrowMemoryError a MemoryError for a size read from corrupt metadata)
+ARROW_ERRORS = (pa.ArrowException, OSError, ValueError, MemoryError, EOFError)
 
 V3_VERSIONS = ("v3.0",)
 V2_VERSIONS = ("v2.0", "v2.1")
@@ -57,10 +63,38 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
         raise RsclvizError(f"{path}: missing file")
     try:
         return pq.read_table(path, columns=columns)
-    except (pa.ArrowInvalid, OSError) as e:
-        raise RsclvizError(f"{path}: cannot read parquet ({e})") from None
     except KeyError as e:
         raise RsclvizError(f"{path}: missing column {e}") from None
+    except ARROW_ERRORS as e:
+        raise RsclvizError(f"{path}: cannot read parquet ({one_line(e)})") from None
+
+
+def read_schema(path: Path) -> pa.Schema:
+    """pq.read_schema with one-line errors naming the file."""
+    if not path.is_file():
+        raise RsclvizError(f"{path}: missing file")
+    try:
+        return pq.read_schema(path)
+    except ARROW_ERRORS as e:
+        raise RsclvizError(f"{path}: cannot read parquet ({one_line(e)})") from None
+
+
+def parquet_rows(path: Path) -> int:
+    """The row count a parquet file's footer declares (nothing else is read)."""
+    try:
+        return int(pq.read_metadata(path).num_rows)
+    except ARROW_ERRORS as e:
+        raise RsclvizError(f"{path}: cannot read parquet ({one_line(e)})") from None
+
+
+def as_int(value: Any, where: str, what: str) -> int:
+    """An integer metadata value (a JSON/parquet int; integral floats accepted), else a
+    one-line RsclvizError naming `where` and `what`."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return int(value)
+    if isinstance(value, (float, np.floating)) and float(value).is_integer():
+        return int(value)
+    raise RsclvizError(f"{where}: {what} must be an integer, got {value!r}")
 
 
 def _template(info: dict[str, Any], key: str, root: Path, **fields: Any) -> Path:
@@ -68,9 +102,10 @@ def _template(info: dict[str, Any], key: str, root: Path, **fields: Any) -> Path
     if not isinstance(template, str):
         raise RsclvizError(f"{root / INFO_PATH}: missing {key!r} path template")
     try:
-        return root / template.format(**fields)
-    except (KeyError, IndexError, ValueError) as e:
+        path = root / template.format(**fields)
+    except (KeyError, IndexError, ValueError, AttributeError, TypeError) as e:
         raise RsclvizError(f"{root / INFO_PATH}: bad {key!r} template {template!r} ({e})") from None
+    return inside_root(root, path, f"{root / INFO_PATH}: {key!r}")
 
 
 def _video_keys(info: dict[str, Any]) -> list[str]:
@@ -91,7 +126,7 @@ def _v3_tasks(root: Path) -> dict[int, str]:
         raise RsclvizError(f"{path}: no 'task' column (task strings)")
     idx = table.column("task_index").to_pylist()
     text = table.column(text_col).to_pylist()
-    return {int(i): str(t) for i, t in zip(idx, text)}
+    return {as_int(i, str(path), "task_index"): str(t) for i, t in zip(idx, text)}
 
 
 def _v3_episode_table(root: Path) -> tuple[dict[str, list[Any]], Path]:
@@ -100,15 +135,12 @@ def _v3_episode_table(root: Path) -> tuple[dict[str, list[Any]], Path]:
         raise RsclvizError(f"{root / EPISODES_DIR}: missing (no episodes parquet files)")
     parts = []
     for path in files:
-        try:
-            names = pq.read_schema(path).names
-        except (pa.ArrowInvalid, OSError) as e:
-            raise RsclvizError(f"{path}: cannot read parquet ({e})") from None
+        names = read_schema(path).names
         parts.append(read_parquet(path, [n for n in names if not n.startswith("stats/")]))
     try:
         table = pa.concat_tables(parts, promote_options="default")
-    except pa.ArrowInvalid as e:
-        raise RsclvizError(f"{files[0].parent.parent}: episode files disagree ({e})") from None
+    except ARROW_ERRORS as e:
+        raise RsclvizError(f"{files[0].parent.parent}: episode files disagree ({one_line(e)})") from None
     return table.to_pydict(), files[0] if len(files) == 1 else root / EPISODES_DIR
 
 
@@ -124,11 +156,15 @@ def parse_v3(root: Path, info: dict[str, Any]) -> Layout:
     if missing:
         raise RsclvizError(f"{ep_path}: missing columns {missing}")
     n = len(cols["episode_index"])
-    rows = sorted(range(n), key=lambda r: cols["episode_index"][r])
     # Rows of one data file hold its episodes contiguously; the file's first row is the
     # smallest dataset_from_index among them.
     file_of: dict[int, Path] = {}
     file_start: dict[Path, int] = {}
+    for c in required:
+        if c.endswith("from_timestamp"):
+            continue
+        cols[c] = [as_int(v, str(ep_path), f"column {c!r}") for v in cols[c]]
+    rows = sorted(range(n), key=lambda r: cols["episode_index"][r])
     for r in rows:
         path = _template(info, "data_path", root, chunk_index=cols["data/chunk_index"][r],
                          file_index=cols["data/file_index"][r])
@@ -137,8 +173,8 @@ def parse_v3(root: Path, info: dict[str, Any]) -> Layout:
                                cols["dataset_from_index"][r])
     episodes = []
     for r in rows:
-        i, length = int(cols["episode_index"][r]), int(cols["length"][r])
-        start, stop = int(cols["dataset_from_index"][r]), int(cols["dataset_to_index"][r])
+        i, length = cols["episode_index"][r], cols["length"][r]
+        start, stop = cols["dataset_from_index"][r], cols["dataset_to_index"][r]
         if stop - start != length:
             raise RsclvizError(f"{ep_path}: episode {i} has length {length} but "
                                f"dataset_from/to_index span {stop - start} frames")
@@ -147,8 +183,14 @@ def parse_v3(root: Path, info: dict[str, Any]) -> Layout:
             vpath = _template(info, "video_path", root, video_key=vkey,
                               chunk_index=cols[f"videos/{vkey}/chunk_index"][r],
                               file_index=cols[f"videos/{vkey}/file_index"][r])
-            videos[vkey] = (vpath, float(cols[f"videos/{vkey}/from_timestamp"][r]))
+            t0 = cols[f"videos/{vkey}/from_timestamp"][r]
+            if isinstance(t0, bool) or not isinstance(t0, (int, float)) or not 0 <= t0 < float("inf"):
+                raise RsclvizError(f"{ep_path}: episode {i} videos/{vkey}/from_timestamp must be a "
+                                   f"non-negative number, got {t0!r}")
+            videos[vkey] = (vpath, float(t0))
         ep_tasks = cols.get("tasks", [None] * n)[r] or []
+        if not isinstance(ep_tasks, list):
+            raise RsclvizError(f"{ep_path}: episode {i} 'tasks' must be a list of strings")
         episodes.append(EpisodeLoc(i, length, [str(t) for t in ep_tasks], file_of[r],
                                    start - file_start[file_of[r]], start, videos))
     return Layout(tasks, episodes)
@@ -161,17 +203,23 @@ def parse_v2(root: Path, info: dict[str, Any]) -> Layout:
     for n, row in enumerate(read_jsonl(tasks_path), 1):
         if "task_index" not in row or "task" not in row:
             raise RsclvizError(f"{tasks_path}: line {n} needs 'task_index' and 'task'")
-        tasks[int(row["task_index"])] = str(row["task"])
+        tasks[as_int(row["task_index"], f"{tasks_path}: line {n}", "'task_index'")] = str(row["task"])
     ep_path = root / V2_EPISODES_PATH
     rows = read_jsonl(ep_path)
     for n, row in enumerate(rows, 1):
         if "episode_index" not in row or "length" not in row:
             raise RsclvizError(f"{ep_path}: line {n} needs 'episode_index' and 'length'")
-    rows.sort(key=lambda row: int(row["episode_index"]))
-    chunks_size = int(info.get("chunks_size", 1000))
+        row["episode_index"] = as_int(row["episode_index"], f"{ep_path}: line {n}", "'episode_index'")
+        row["length"] = as_int(row["length"], f"{ep_path}: line {n}", "'length'")
+        if not isinstance(row.get("tasks", []), list):
+            raise RsclvizError(f"{ep_path}: line {n} 'tasks' must be a list of strings")
+    rows.sort(key=lambda row: row["episode_index"])
+    chunks_size = as_int(info.get("chunks_size", 1000), str(root / INFO_PATH), "'chunks_size'")
+    if chunks_size < 1:
+        raise RsclvizError(f"{root / INFO_PATH}: 'chunks_size' must be >= 1, got {chunks_size}")
     episodes, from_index = [], 0
     for row in rows:
-        i, length = int(row["episode_index"]), int(row["length"])
+        i, length = row["episode_index"], row["length"]
         chunk = i // chunks_size
         data_file = _template(info, "data_path", root, episode_chunk=chunk, episode_index=i)
         videos = {vkey: (_template(info, "video_path", root, episode_chunk=chunk, video_key=vkey,
@@ -197,7 +245,7 @@ def verify(root: Path, info: dict[str, Any], layout: Layout, *, check_index: boo
         raise RsclvizError(f"{root}: episode indices are not unique")
     total_frames = sum(ep.length for ep in layout.episodes)
     for key, actual in (("total_episodes", len(indices)), ("total_frames", total_frames)):
-        if key in info and int(info[key]) != actual:
+        if key in info and as_int(info[key], str(info_path), repr(key)) != actual:
             raise RsclvizError(f"{info_path}: {key} is {info[key]} but the episodes metadata "
                                f"gives {actual}")
     by_file: dict[Path, list[EpisodeLoc]] = defaultdict(list)
@@ -212,16 +260,17 @@ def verify(root: Path, info: dict[str, Any], layout: Layout, *, check_index: boo
     for path, eps in by_file.items():
         if not path.is_file():
             raise RsclvizError(f"{path}: missing data file (episode {eps[0].index})")
-        try:
-            names = pq.read_schema(path).names
-        except (pa.ArrowInvalid, OSError) as e:
-            raise RsclvizError(f"{path}: cannot read parquet ({e})") from None
+        names = read_schema(path).names
         absent = [c for c in columns if c not in names]
         if absent:
             raise RsclvizError(f"{path}: missing columns {absent} listed in {INFO_PATH}")
         wanted = ["episode_index", "frame_index"] + (["index"] if check_index else [])
-        table = read_parquet(path, wanted)
         expected = sum(ep.length for ep in eps)
+        declared = parquet_rows(path)  # checked before any column is read
+        if declared != expected:
+            raise RsclvizError(f"{path}: has {declared} rows but the episodes metadata "
+                               f"puts {expected} frames in it")
+        table = read_parquet(path, wanted)
         if table.num_rows != expected:
             raise RsclvizError(f"{path}: has {table.num_rows} rows but the episodes metadata "
                                f"puts {expected} frames in it")

@@ -15,6 +15,7 @@ from rsclviz.errors import RsclvizError
 # zlib level 1: lossless like any PNG, ~2x faster to write than the default level 6 and only a
 # few percent larger on rendered frames.
 PNG_COMPRESS_LEVEL = 1
+MAX_IMAGE_PIXELS = 1 << 24  # per camera frame (4096 x 4096): larger declared sizes are refused
 
 
 def encode_png(frame: np.ndarray) -> bytes:
@@ -38,13 +39,23 @@ def decode_image(data: bytes | None, path: str | None, root: Path, where: str) -
     """
     if data is None and not path:
         raise RsclvizError(f"{where}: image has neither bytes nor path")
+    if data is None:  # a file next to the data: it must stay inside the dataset
+        from rsclviz.datasets.layout import inside_root
+
+        inside_root(root, root / str(path), f"{where}: image path")
     try:
         img = Image.open(io.BytesIO(data) if data is not None else root / str(path))
+        if img.width * img.height > MAX_IMAGE_PIXELS:  # checked before decoding
+            raise RsclvizError(f"{where}: image of {img.width} x {img.height} pixels, more than "
+                               f"the limit of {MAX_IMAGE_PIXELS}")
         if img.mode != "RGB":
             img = img.convert("RGB")
         return np.asarray(img)
-    except (OSError, ValueError) as e:  # PIL: UnidentifiedImageError is an OSError
-        raise RsclvizError(f"{where}: cannot decode image ({e})") from None
+    except RsclvizError:
+        raise
+    except (OSError, ValueError, SyntaxError, EOFError, Image.DecompressionBombError) as e:
+        # PIL: UnidentifiedImageError is an OSError; damaged PNG chunks raise SyntaxError
+        raise RsclvizError(f"{where}: cannot decode image ({' '.join(str(e).split())})") from None
 
 
 def decode_image_column(column: pa.Array | pa.ChunkedArray, root: Path, where: str) -> np.ndarray:

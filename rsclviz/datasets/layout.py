@@ -108,14 +108,62 @@ def hf_schema_metadata(features: dict[str, dict[str, Any]]) -> dict[bytes, bytes
     return {b"huggingface": json.dumps({"info": {"features": feats}}).encode()}
 
 
+MAX_FEATURE_ELEMENTS = 1 << 26  # per frame and feature (a 4096 x 4096 x 4 image is 1 << 26)
+
+
+def check_features(features: Any, where: str) -> None:
+    """info.json's 'features': every spec an object with a string dtype and a shape of positive
+    integers (at most MAX_FEATURE_ELEMENTS elements per frame); camera features ("image",
+    "video") are [H, W, 3] or, with names starting "channels", [3, H, W]. Raises RsclvizError."""
+    if not isinstance(features, dict):
+        raise RsclvizError(f"{where}: 'features' must map keys to {{dtype, shape}}")
+    for key, spec in features.items():
+        if not isinstance(spec, dict) or not isinstance(spec.get("dtype"), str) or "shape" not in spec:
+            raise RsclvizError(f"{where}: feature {key!r} needs a string 'dtype' and a 'shape'")
+        shape = spec["shape"]
+        if not isinstance(shape, list) or not shape or not all(
+                isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in shape):
+            raise RsclvizError(f"{where}: feature {key!r} shape must be a list of positive "
+                               f"integers, got {shape!r}")
+        if int(np.prod(shape, dtype=object)) > MAX_FEATURE_ELEMENTS:
+            raise RsclvizError(f"{where}: feature {key!r} shape {shape} has more than "
+                               f"{MAX_FEATURE_ELEMENTS} elements per frame (the limit)")
+        if spec["dtype"] in CAMERA_DTYPES:
+            if len(shape) != 3:
+                raise RsclvizError(f"{where}: camera feature {key!r} shape must be [height, width, "
+                                   f"3] (or [3, height, width]), got {shape}")
+            names = spec.get("names")
+            first = isinstance(names, list) and len(names) == 3 and names[0] in ("channels", "channel", "c")
+            if (shape[0] if first else shape[2]) != 3:
+                raise RsclvizError(f"{where}: camera feature {key!r} shape {shape} does not have 3 "
+                                   "colour channels")
+        elif spec["dtype"] != "string":
+            try:
+                np.dtype(spec["dtype"])
+            except TypeError:
+                raise RsclvizError(f"{where}: feature {key!r} has unknown dtype {spec['dtype']!r}") from None
+
+
+def inside_root(root: Path, path: Path, where: str) -> Path:
+    """`path` if it stays inside the dataset `root` once resolved (symlinks followed); a path
+    that leads outside is refused (RsclvizError naming `where`): a dataset reads only its own files."""
+    try:
+        real, base = path.resolve(), root.resolve()
+    except (OSError, RuntimeError) as e:
+        raise RsclvizError(f"{where}: cannot resolve {path} ({e})") from None
+    if not real.is_relative_to(base):
+        raise RsclvizError(f"{where}: {path} points outside the dataset root {root}; refusing to read it")
+    return path
+
+
 def read_json(path: Path) -> Any:
     """Load a JSON file; a missing or malformed file is a one-line `RsclvizError`."""
     if not path.is_file():
         raise RsclvizError(f"{path}: missing file")
     try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise RsclvizError(f"{path}: not valid JSON ({e})") from None
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise RsclvizError(f"{path}: not valid JSON ({' '.join(str(e).split()) or 'nested too deeply'})") from None
 
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -124,7 +172,7 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
         raise RsclvizError(f"{path}: missing file")
     rows = []
     try:
-        lines = path.read_text().splitlines()
+        lines = path.read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise RsclvizError(f"{path}: cannot read ({e})") from None
     for n, line in enumerate(lines, 1):
@@ -132,7 +180,7 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
             continue
         try:
             row = json.loads(line)
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, RecursionError) as e:
             raise RsclvizError(f"{path}: line {n} is not valid JSON ({e})") from None
         if not isinstance(row, dict):
             raise RsclvizError(f"{path}: line {n} is not a JSON object")

@@ -31,6 +31,7 @@ from rsclviz.datasets.formats import (
     Layout,
     parse_v2,
     parse_v3,
+    ARROW_ERRORS,
     read_parquet,
     verify,
 )
@@ -43,11 +44,13 @@ from rsclviz.datasets.layout import (
     STANDARD_FEATURES,
     STATS_PATH,
     camera_hw,
+    check_features,
     read_json,
 )
 from rsclviz.datasets.modality import check_modality, resolve_slice
 from rsclviz.datasets.video import decode_frames
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
 
 
 def open_dataset(path: str | os.PathLike) -> "Dataset":
@@ -63,11 +66,9 @@ def open_dataset(path: str | os.PathLike) -> "Dataset":
         if key not in info:
             raise RsclvizError(f"{root / INFO_PATH}: missing {key!r}")
     fps = info["fps"]
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < float("inf"):
         raise RsclvizError(f"{root / INFO_PATH}: fps must be a positive number, got {fps!r}")
-    if not isinstance(info["features"], dict) or not all(
-            isinstance(s, dict) and "dtype" in s and "shape" in s for s in info["features"].values()):
-        raise RsclvizError(f"{root / INFO_PATH}: 'features' must map keys to {{dtype, shape}}")
+    check_features(info["features"], str(root / INFO_PATH))
     if version in V3_VERSIONS:
         layout = parse_v3(root, info)
     elif version in V2_VERSIONS:
@@ -239,17 +240,27 @@ class Dataset:
 
     def _read_rows(self, path: Path, start: int, stop: int, columns: list[str]) -> pa.Table:
         """Rows [start, stop) of a parquet file, reading only the row groups that hold them."""
-        if path not in self._row_groups:
-            md = pq.read_metadata(path)
-            self._row_groups[path] = np.cumsum([0] + [md.row_group(g).num_rows
-                                                      for g in range(md.num_row_groups)])
-        bounds = self._row_groups[path]
-        first = int(np.searchsorted(bounds, start, side="right")) - 1
-        last = int(np.searchsorted(bounds, stop, side="left"))  # exclusive
         try:
+            if path not in self._row_groups:
+                md = pq.read_metadata(path)
+                self._row_groups[path] = np.cumsum([0] + [md.row_group(g).num_rows
+                                                          for g in range(md.num_row_groups)])
+            bounds = self._row_groups[path]
+            first = int(np.searchsorted(bounds, start, side="right")) - 1
+            last = int(np.searchsorted(bounds, stop, side="left"))  # exclusive
+            if first < 0 or last > len(bounds) - 1 or bounds[-1] < stop:
+                raise RsclvizError(f"{path}: rows {start}..{stop - 1} are not in the file "
+                                   f"({int(bounds[-1])} rows); changed since it was opened?")
             table = pq.ParquetFile(path).read_row_groups(list(range(first, last)), columns=columns)
-        except (pa.ArrowInvalid, OSError) as e:
-            raise RsclvizError(f"{path}: cannot read parquet ({e})") from None
+            if table.num_rows != int(bounds[last] - bounds[first]):
+                raise RsclvizError(f"{path}: row groups hold {table.num_rows} rows, the footer "
+                                   f"declares {int(bounds[last] - bounds[first])}")
+        except KeyError as e:
+            raise RsclvizError(f"{path}: missing column {e}") from None
+        except ARROW_ERRORS as e:
+            if isinstance(e, RsclvizError):
+                raise
+            raise RsclvizError(f"{path}: cannot read parquet ({one_line(e)})") from None
         return table.slice(start - int(bounds[first]), stop - start)
 
     def _read_numeric(self, loc: EpisodeLoc, keys: list[str]) -> dict[str, np.ndarray]:

@@ -225,14 +225,14 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
     `cameras` sets the view order for an HF backbone (a native one stores its own)."""
     from safetensors.torch import load_file
 
-    from rsclviz.train.checkpoint import refuse_pickle
+    from rsclviz.train.checkpoint import _read_json, check_safetensors, refuse_pickle
 
     p = Path(path)
     refuse_pickle(p)
     if not p.is_dir():
         raise RsclvizError(f"{p}: no such backbone directory")
     if (p / META).is_file():
-        meta = json.loads((p / META).read_text())
+        meta = _read_json(p / META, dict)
         if meta.get("kind") == "hf":
             from rsclviz.model.hf_backbone import HFBackbone
             return HFBackbone.from_meta(p, meta)
@@ -242,16 +242,20 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
         sha = _sha256(wpath)
         if meta.get("sha256") != sha:
             raise RsclvizError(f"{wpath}: weights do not match the sha256 in {META} (corrupt or replaced)")
-        c = dict(meta["config"])
-        cfg = BackboneConfig.for_size(c.pop("size", "small"), **c)
-        model = Backbone(cfg)
+        try:
+            c = dict(meta["config"])
+            cfg = BackboneConfig.for_size(c.pop("size", "small"), **c)
+            model = Backbone(cfg)
+        except (KeyError, TypeError, ValueError, ZeroDivisionError, RuntimeError) as e:
+            raise RsclvizError(f"{p / META}: no valid backbone 'config' ({' '.join(str(e).split())})") from None
+        check_safetensors(wpath)
         try:
             model.load_state_dict(load_file(str(wpath)))
         except (RuntimeError, Exception) as e:  # noqa: BLE001 - safetensors raises several types
             raise RsclvizError(f"{wpath}: cannot load backbone weights ({str(e).splitlines()[0]})") from None
         model.fingerprint = sha
         return freeze(model)
-    if (p / "config.json").is_file() and "model_type" in json.loads((p / "config.json").read_text()):
+    if (p / "config.json").is_file() and "model_type" in _read_json(p / "config.json", dict):
         from rsclviz.model.hf_backbone import HFBackbone
         return HFBackbone.load(p, cameras=cameras or [])
     raise RsclvizError(f"{p}: not a backbone (no {META}; not a Hugging Face model directory)")

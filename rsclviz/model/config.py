@@ -33,8 +33,8 @@ def read_toml(path: str | os.PathLike) -> dict[str, Any]:
             return tomllib.load(f)
     except OSError as e:
         raise RsclvizError(f"{path}: cannot read config ({e.strerror})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise RsclvizError(f"{path}: invalid TOML ({e})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise RsclvizError(f"{path}: invalid TOML ({' '.join(str(e).split())})") from None
 
 
 @dataclass
@@ -143,7 +143,8 @@ class TrainConfig:
             bad(f"lambda_schedule must be one of {LAMBDA_SCHEDULES}, got {self.lambda_schedule!r}")
         for name in ("steps", "batch_size", "d_model", "dit_layers", "horizon", "projection_dim",
                      "projector_hidden", "log_every", "ckpt_every", "num_inference_steps",
-                     "num_timestep_buckets", "keep_checkpoints", "threads"):
+                     "num_timestep_buckets", "keep_checkpoints", "threads", "dit_heads",
+                     "adapter_heads"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 bad(f"{name} must be a positive integer, got {v!r}")

@@ -97,21 +97,22 @@ class FeatureCache:
             return "missing"
         try:
             meta = json.loads(meta_p.read_text())
-        except (OSError, json.JSONDecodeError):
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
             return "unreadable meta.json"
-        if meta.get("key") != key or meta.get("format") != FORMAT:
+        if not isinstance(meta, dict) or meta.get("key") != key or meta.get("format") != FORMAT:
             return "stale (dataset or backbone changed)"
         for name in (TOKENS, ROWS):
             p = path / name
             if not p.is_file():
                 return f"{name} missing"
             try:
-                arr = np.load(p, mmap_mode="r")
-            except (ValueError, OSError) as e:
-                return f"{name} unreadable ({e})"
-            if list(arr.shape) != meta["shapes"][name]:
-                return f"{name} has shape {list(arr.shape)}, expected {meta['shapes'][name]}"
-            if _sha_file(p) != meta["sha256"][name]:
+                want, sha = list(meta["shapes"][name]), meta["sha256"][name]
+                arr = np.load(p, mmap_mode="r", allow_pickle=False)
+            except (ValueError, OSError, KeyError, TypeError, EOFError) as e:
+                return f"{name} unreadable ({' '.join(str(e).split())})"
+            if list(arr.shape) != want:
+                return f"{name} has shape {list(arr.shape)}, expected {want}"
+            if _sha_file(p) != sha:
                 return f"{name} checksum mismatch (corrupt)"
         return None
 

@@ -28,6 +28,7 @@ from typing import Any
 import torch
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
 
 PICKLE_SUFFIXES = (".pt", ".pth", ".pkl", ".pickle", ".ckpt", ".bin", ".joblib")
 FORMAT = 1
@@ -60,19 +61,118 @@ def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
     refuse_pickle(path)
     if not path.is_file():
         raise RsclvizError(f"{path}: missing")
+    check_safetensors(path)
     try:
         return load_file(str(path))
     except Exception as e:  # noqa: BLE001 - safetensors raises several types for bad files
-        raise RsclvizError(f"{path}: not a readable safetensors file ({str(e).splitlines()[0]})") from None
+        raise RsclvizError(f"{path}: not a readable safetensors file ({one_line(e)})") from None
 
 
-def _read_json(path: Path) -> Any:
+def check_safetensors(path: Path) -> None:
+    """Refuse a .safetensors file whose header is not what the format allows, before the
+    library reads it: an 8-byte little-endian header size within the file and at most
+    MAX_SAFETENSORS_HEADER, a JSON object header, and every tensor's byte range inside the file
+    and consistent with its dtype and shape. Raises RsclvizError naming the file."""
+    import struct
+
+    size = path.stat().st_size
     try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise RsclvizError(f"{path}: missing") from None
-    except json.JSONDecodeError as e:
-        raise RsclvizError(f"{path}: invalid JSON ({e})") from None
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8:
+                raise RsclvizError(f"{path}: not a safetensors file ({size} bytes, shorter than its "
+                                   "8-byte header size)")
+            (n,) = struct.unpack("<Q", head)
+            if n > MAX_SAFETENSORS_HEADER:
+                raise RsclvizError(f"{path}: corrupt safetensors header: declares {n} header bytes, "
+                                   f"more than the limit of {MAX_SAFETENSORS_HEADER}")
+            if 8 + n > size:
+                raise RsclvizError(f"{path}: truncated safetensors file: the header declares {n} "
+                                   f"bytes but the file has {size - 8} after the size field")
+            raw = f.read(n)
+    except OSError as e:
+        raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)})") from None
+    try:
+        header = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise RsclvizError(f"{path}: corrupt safetensors header (not JSON: {one_line(e)})") from None
+    if not isinstance(header, dict):
+        raise RsclvizError(f"{path}: corrupt safetensors header (not a JSON object)")
+    data = size - 8 - n
+    for name, t in header.items():
+        if name == "__metadata__":
+            continue
+        try:
+            dtype, shape, (lo, hi) = t["dtype"], list(t["shape"]), t["data_offsets"]
+            count = 1
+            for d in shape:
+                if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+                    raise ValueError
+                count *= d
+            lo, hi = int(lo), int(hi)
+        except (TypeError, KeyError, ValueError):
+            raise RsclvizError(f"{path}: corrupt safetensors header (tensor {name!r} has no valid "
+                               "dtype, shape and data_offsets)") from None
+        width = _ST_BYTES.get(dtype)
+        if not 0 <= lo <= hi <= data or (width is not None and (hi - lo) != count * width):
+            raise RsclvizError(f"{path}: truncated or corrupt: tensor {name!r} {dtype} {shape} "
+                               f"declares bytes {lo}..{hi} of the {data} data bytes the file holds")
+
+
+MAX_SAFETENSORS_HEADER = 100 << 20  # the safetensors library's own limit (100 MB)
+_ST_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1,
+             "U64": 8, "U32": 4, "U16": 2, "U8": 1, "BOOL": 1}
+
+
+def _read_json(path: Path, expect: type | None = None) -> Any:
+    """A JSON file (optionally of type `expect`); any problem is one RsclvizError naming it."""
+    if not path.is_file():
+        raise RsclvizError(f"{path}: missing" if not path.exists() else f"{path}: not a regular file")
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RsclvizError(f"{path}: invalid JSON ({one_line(e)})") from None
+    except RecursionError:
+        raise RsclvizError(f"{path}: invalid JSON (nested too deeply)") from None
+    if expect is not None and not isinstance(obj, expect):
+        raise RsclvizError(f"{path}: expected a JSON {'object' if expect is dict else expect.__name__}, "
+                           f"got {type(obj).__name__}")
+    return obj
+
+
+def read_config(path: Path) -> tuple[dict, Any]:
+    """A run's or checkpoint's config.json -> (the JSON object, its validated TrainConfig).
+
+    Every part the loaders use is checked: "format", "config" (a TrainConfig), "model"
+    (state_dim, action_dim, d_cond: positive integers) and "backbone" (path, fingerprint)."""
+    from rsclviz.model.config import TrainConfig
+
+    info = _read_json(path, dict)
+    if info.get("format") != FORMAT or "config" not in info or "model" not in info:
+        raise RsclvizError(f"{path}: not an rsclviz training config")
+    if not isinstance(info["config"], dict):
+        raise RsclvizError(f"{path}: 'config' must be an object of TrainConfig fields")
+    model = info["model"]
+    for key in ("state_dim", "action_dim", "d_cond"):
+        v = model.get(key) if isinstance(model, dict) else None
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 < v <= 1 << 20:
+            raise RsclvizError(f"{path}: 'model' needs {key!r} as a positive integer, got {v!r}")
+    bb = info.get("backbone")
+    if not isinstance(bb, dict) or not isinstance(bb.get("path"), str) \
+            or not isinstance(bb.get("fingerprint"), str):
+        raise RsclvizError(f"{path}: needs 'backbone' with the backbone's 'path' and 'fingerprint'")
+    cams = bb.get("cameras")
+    if cams is not None and not (isinstance(cams, list) and all(isinstance(c, str) for c in cams)):
+        raise RsclvizError(f"{path}: 'backbone' 'cameras' must be a list of camera names")
+    try:
+        cfg = TrainConfig.from_dict(info["config"], where=str(path))
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError) as e:
+        if isinstance(e, RsclvizError):
+            raise
+        raise RsclvizError(f"{path}: invalid 'config' ({one_line(e)})") from None
+    return info, cfg
 
 
 # -- optimizer state <-> safetensors ---------------------------------------------------------------
@@ -148,20 +248,56 @@ def save_checkpoint(run: Path, step: int, vla, opt, param_names: list[list[str]]
 
 
 def latest_checkpoint(run: Path) -> Path | None:
+    """RUN/checkpoints/<dir> named by latest.json (None without latest.json); the name must be
+    a checkpoint directory inside RUN/checkpoints (no path separators, no "..")."""
     ptr = run / "checkpoints" / "latest.json"
     if not ptr.is_file():
         return None
-    d = run / "checkpoints" / _read_json(ptr)["dir"]
-    if not d.is_dir():
-        raise RsclvizError(f"{ptr}: points to a missing checkpoint {d.name}")
+    latest = _read_json(ptr, dict)
+    name = latest.get("dir")
+    if not isinstance(name, str) or not name or name in (".", "..") or "/" in name \
+            or "\\" in name or "\0" in name:
+        raise RsclvizError(f"{ptr}: needs 'dir', the name of a checkpoint directory in "
+                           f"{ptr.parent}, got {name!r}")
+    d = run / "checkpoints" / name
+    if not d.is_dir() or d.is_symlink():
+        raise RsclvizError(f"{ptr}: points to a missing checkpoint {name}")
     return d
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """A run's metrics.jsonl: one JSON object with an integer "step" per line."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise RsclvizError(f"{path}: cannot read ({getattr(e, 'strerror', None) or one_line(e)})") from None
+    rows = []
+    for n, line in enumerate(lines, 1):
+        try:
+            row = json.loads(line)
+        except (json.JSONDecodeError, RecursionError):
+            row = None
+        if not isinstance(row, dict) or isinstance(row.get("step"), bool) or not isinstance(row.get("step"), int):
+            raise RsclvizError(f"{path}: line {n} is not a JSON object with an integer 'step'")
+        rows.append(row)
+    return rows
 
 
 def load_training_state(ck: Path, vla, opt) -> dict:
     """Restore weights and optimizer from a checkpoint directory; returns trainer_state.json."""
     _load_into(vla, _load_tensors(ck / MODEL), ck / MODEL)
-    optimizer_from_tensors(opt, _load_tensors(ck / OPTIM), _read_json(ck / OPTIM_META))
-    return _read_json(ck / TRAINER)
+    meta = _read_json(ck / OPTIM_META, dict)
+    try:
+        optimizer_from_tensors(opt, _load_tensors(ck / OPTIM), meta)
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as e:
+        if isinstance(e, RsclvizError):
+            raise RsclvizError(f"{ck / OPTIM_META}: {e}") from None
+        raise RsclvizError(f"{ck / OPTIM_META}: does not describe this optimizer ({one_line(e)})") from None
+    state = _read_json(ck / TRAINER, dict)
+    step = state.get("step")
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise RsclvizError(f"{ck / TRAINER}: 'step' must be a non-negative integer, got {step!r}")
+    return state
 
 
 def _load_into(vla, state: dict, where: Path) -> None:
@@ -233,20 +369,21 @@ def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = No
     The backbone is RUN/backbone when present, else the path recorded in config.json (or
     `backbone` when given). Nothing is unpickled: a .pt/.pkl path is refused."""
     from rsclviz.model.backbone import load_backbone
-    from rsclviz.model.config import TrainConfig
     from rsclviz.model.vla import VLA
 
     p = Path(path)
     refuse_pickle(p)
     if p.is_file():
+        if p.name not in (CONFIG, MODEL):
+            raise RsclvizError(f"{p}: not a training run or checkpoint directory (a file)")
         p = p.parent
     if not (p / CONFIG).is_file():
         raise RsclvizError(f"{p}: not a training run or checkpoint (no {CONFIG})")
-    info = _read_json(p / CONFIG)
-    if info.get("format") != FORMAT or "config" not in info or "model" not in info:
-        raise RsclvizError(f"{p / CONFIG}: not an rsclviz training config")
-    cfg = TrainConfig.from_dict(info["config"], where=str(p / CONFIG))
-    vla = VLA.from_meta(cfg, info["model"])
+    info, cfg = read_config(p / CONFIG)
+    try:
+        vla = VLA.from_meta(cfg, info["model"])
+    except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as e:
+        raise RsclvizError(f"{p / CONFIG}: cannot build the model it describes ({one_line(e)})") from None
     _load_into(vla, _load_tensors(p / MODEL), p / MODEL)
     vla.eval()
     if backbone is None:

@@ -124,8 +124,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
     if not resume and out.is_dir() and (ck_dir is not None or (out / "metrics.jsonl").exists()):
         raise RsclvizError(f"{out}: a run already exists there (pass --resume to continue it)")
     if resume and ck_dir is not None:
-        saved = ckpt._read_json(ck_dir / ckpt.CONFIG)
-        cfg = TrainConfig.from_dict(saved["config"], where=str(ck_dir / ckpt.CONFIG))
+        cfg = ckpt.read_config(ck_dir / ckpt.CONFIG)[1]
         if resume_steps is not None:
             cfg = cfg.replace(steps=resume_steps)
     if cfg.batch_size % dist.world:
@@ -178,7 +177,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
                 shutil.copyfile(Path(backbone) / f, tmpb / f)
             os.replace(tmpb, out / "backbone")
         if start and metrics_path.exists():   # drop lines logged after the checkpoint we resume
-            log = [r for r in map(json.loads, metrics_path.read_text().splitlines()) if r["step"] <= start]
+            log = [r for r in ckpt.read_metrics(metrics_path) if r["step"] <= start]
             write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in log))
         elif metrics_path.exists():
             metrics_path.unlink()

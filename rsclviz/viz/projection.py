@@ -155,11 +155,13 @@ def _read_cache(path: Path, n: int, dim: int) -> np.ndarray | None:
 def _load(path: Path) -> np.ndarray | None:
     if not path.is_file():
         return None
-    try:
-        y = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError):
+    from rsclviz.errors import RsclvizError
+    from rsclviz.io import read_npy
+
+    try:  # sizes bounded before reading: a damaged cache file is a miss, never a MemoryError
+        return read_npy(path)
+    except RsclvizError:
         return None
-    return y if isinstance(y, np.ndarray) else None
 
 
 def _save(path: Path, y: np.ndarray) -> None:
