@@ -45,6 +45,12 @@ class Protocol:
     n_perm: int = 200
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        # numpy's generators take only seeds >= 0; checked here so the error names the seed,
+        # not the first bundle it would have been used on
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise RsclvizError(f"seed must be a non-negative integer, got {self.seed!r}")
+
 
 def _null_mode(episode: np.ndarray) -> str:
     _, counts = np.unique(episode, return_counts=True)

@@ -169,7 +169,7 @@ def read_config(path: Path) -> tuple[dict, Any]:
     try:
         cfg = TrainConfig.from_dict(info["config"], where=str(path))
     except (TypeError, ValueError, ZeroDivisionError, OverflowError) as e:
-        if isinstance(e, RsclvizError):
+        if isinstance(e, RsclvizError) and str(path) in str(e):
             raise
         raise RsclvizError(f"{path}: invalid 'config' ({one_line(e)})") from None
     return info, cfg
