@@ -26,9 +26,9 @@ def _dataset_matches(path: Path, args_json: dict) -> bool:
     meta = path / "meta" / "rsclviz.json"
     if not (path / "meta" / "info.json").exists() or not meta.exists():
         return False
-    try:
+    try:  # a damaged rsclviz.json (not JSON, not objects) means: regenerate
         stored = json.loads(meta.read_text()).get("dataset", {}).get("args")
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError, AttributeError, RecursionError):
         return False
     return stored == args_json
 

@@ -105,11 +105,16 @@ def dataset_episodes(data: str | os.PathLike, task: str, episodes: int, families
         if any(k not in m for k in ("task_name", "seed", "family", "variant")):
             raise RsclvizError(f"{ds.root}: episode {i} has no generator metadata (task_name, seed, family, "
                                "variant); --states-from needs a dataset made by `rsclviz generate`")
-        if m["task_name"] != task or int(m["family"]) not in families:
+        bad = [k for k in ("seed", "family", "variant") if isinstance(m[k], bool)
+               or not isinstance(m[k], int) or m[k] < 0]
+        if bad:
+            raise RsclvizError(f"{ds.root}: episode {i} generator metadata {bad[0]!r} must be a "
+                               f"non-negative integer, got {m[bad[0]]!r}")
+        if m["task_name"] != task or m["family"] not in families:
             continue
         k = len(out)
-        variant = HELD_OUT_BASE + int(seed) * 10 ** 6 + k if held_out else int(m["variant"])
-        out.append(EvalEpisode(k, task, int(m["family"]), variant, int(m["seed"])))
+        variant = HELD_OUT_BASE + int(seed) * 10 ** 6 + k if held_out else m["variant"]
+        out.append(EvalEpisode(k, task, m["family"], variant, m["seed"]))
         if len(out) == episodes:
             break
     if not out:

@@ -99,9 +99,9 @@ class Stages:
         p = self._path(name)
         if not p.is_file() or not all(o.exists() for o in outputs):
             return False
-        try:
+        try:  # a damaged marker (not JSON, not an object) means: not done
             return json.loads(p.read_text()).get("inputs") == _digest(inputs)
-        except (OSError, json.JSONDecodeError):
+        except (OSError, ValueError, AttributeError, RecursionError):
             return False
 
     def mark(self, name: str, inputs: Any, extra: dict | None = None) -> None:

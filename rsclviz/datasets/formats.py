@@ -260,10 +260,13 @@ def verify(root: Path, info: dict[str, Any], layout: Layout, *, check_index: boo
     for path, eps in by_file.items():
         if not path.is_file():
             raise RsclvizError(f"{path}: missing data file (episode {eps[0].index})")
-        names = read_schema(path).names
+        schema = read_schema(path)
+        names = schema.names
         absent = [c for c in columns if c not in names]
         if absent:
             raise RsclvizError(f"{path}: missing columns {absent} listed in {INFO_PATH}")
+        for c in columns:
+            _check_column_type(path, c, schema.field(c).type, info["features"][c]["dtype"])
         wanted = ["episode_index", "frame_index"] + (["index"] if check_index else [])
         expected = sum(ep.length for ep in eps)
         declared = parquet_rows(path)  # checked before any column is read
@@ -293,3 +296,19 @@ def verify(root: Path, info: dict[str, Any], layout: Layout, *, check_index: boo
                     ix_col[rows], ep.from_index + np.arange(ep.length)):
                 raise RsclvizError(f"{path}: episode {ep.index} index column does not run from "
                                    f"dataset_from_index {ep.from_index}")
+
+
+def _check_column_type(path: Path, key: str, t: pa.DataType, dtype: str) -> None:
+    """A column's arrow type must fit its info.json dtype: numbers (or lists of numbers) for
+    numeric features, `struct<bytes, path>` for images."""
+    if dtype == "image":
+        ok = pa.types.is_struct(t) and {t.field(i).name for i in range(t.num_fields)} >= {"bytes"}
+    elif dtype == "string":
+        ok = True
+    else:
+        while pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
+            t = t.value_type
+        ok = pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t)
+    if not ok:
+        raise RsclvizError(f"{path}: column {key!r} has type {t}, which does not hold the "
+                           f"{dtype} values {INFO_PATH} declares")

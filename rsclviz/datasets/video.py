@@ -36,12 +36,15 @@ def decode_frames(path: Path, n_frames: int, fps: float, start_s: float = 0.0) -
                     frames[k] = frame.to_ndarray(format="rgb24")
     except _NoStream:
         raise RsclvizError(f"{path}: no video stream") from None
-    except (av.error.FFmpegError, OSError) as e:
+    except (av.error.FFmpegError, OSError, ValueError, EOFError) as e:
         reason = getattr(e, "strerror", None) or str(e)  # str(e) repeats the file name
-        raise RsclvizError(f"{path}: cannot decode video ({reason})") from None
+        raise RsclvizError(f"{path}: cannot decode video ({' '.join(str(reason).split())})") from None
     got = sum(f is not None for f in frames)
     if got != n_frames:
         raise RsclvizError(f"{path}: decoded {got} of {n_frames} frames from t={start_s:g}s")
+    shapes = {f.shape for f in frames if f is not None}
+    if len(shapes) != 1:
+        raise RsclvizError(f"{path}: frames of different sizes {sorted(shapes)} (corrupt video)")
     return np.stack(frames)  # type: ignore[arg-type]
 
 

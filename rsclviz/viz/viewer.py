@@ -202,9 +202,9 @@ def load_report(path: str | os.PathLike) -> dict:
     if not path.is_file():
         raise RsclvizError(f"{path}: no such report (--report)")
     try:
-        report = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise RsclvizError(f"{path}: not a readable JSON report ({e})") from None
+        report = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise RsclvizError(f"{path}: not a readable JSON report ({' '.join(str(e).split())})") from None
     if not isinstance(report, dict) or not isinstance(report.get("representations"), list):
         raise RsclvizError(f"{path}: not an rsclviz report (no 'representations' list)")
     return report
