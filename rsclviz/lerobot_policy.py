@@ -200,6 +200,9 @@ def _check_processor_files(p: Path) -> None:
     steps = spec.get("steps", []) if isinstance(spec, dict) else []
     for step in steps:
         name = step.get("state_file") if isinstance(step, dict) else None
+        if name and not (p / str(name)).resolve().is_relative_to(p.resolve()):
+            raise RsclvizError(f"{p}: policy_preprocessor.json names {name}, which is outside "
+                               "the checkpoint directory; refusing to load it")
         if name and not (p / name).is_file():
             raise RsclvizError(f"{p}: policy_preprocessor.json names {name}, which is missing")
 

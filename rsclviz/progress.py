@@ -16,11 +16,21 @@ from rich.progress import (
 T = TypeVar("T")
 
 
+class _Progress(Progress):
+    """A Progress whose bar is dropped when the block fails: the error stays the one stderr line
+    (on a terminal the bar is erased; in a log it is never printed)."""
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.live.transient = True
+        super().__exit__(exc_type, exc, tb)
+
+
 def make_progress(transient: bool = False) -> Progress:
     """A rich Progress with the project's columns; writes to stderr so stdout stays parseable."""
     from rich.console import Console
 
-    return Progress(
+    return _Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),

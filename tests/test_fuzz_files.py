@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from rsclviz.bundle import Bundle
@@ -184,6 +184,7 @@ def dataset_commands(fx, d: Path, w: Path) -> list[list]:
 
 @settings(FUZZ, max_examples=16)
 @given(which=st.sampled_from(DATASET_FILES), how=corruption)
+@example(which=DATASET_FILES[0], how=("flip", 4, 1))  # a data page found damaged mid-extraction
 def test_fuzz_dataset_files(fx, which, how):
     w = fresh(fx, "ds")
     d = w / "data"
@@ -194,6 +195,24 @@ def test_fuzz_dataset_files(fx, which, how):
         assert_refused_or_fine(args, [str(d)], [w, fx["run"]])
         for out in ("x.npz", "v.rrd"):
             (w / out).unlink(missing_ok=True)
+
+
+@settings(FUZZ, max_examples=6)
+@given(which=st.sampled_from(DATASET_FILES[:3]), how=corruption)
+@example(which=DATASET_FILES[0], how=("flip", 4, 1))  # found while building the feature cache
+def test_fuzz_dataset_files_for_training(fx, which, how):
+    w = fresh(fx, "dstrain")
+    d = w / "data"
+    shutil.copytree(fx["data"], d)
+    p = d / which
+    p.write_bytes(corrupt(p.read_bytes(), how))
+    for args in (["pretrain-backbone", "--data", d, "--out", w / "bb", "--size", "tiny",
+                  "--steps", "1", "--batch-size", "4"],
+                 ["train", "--data", d, "--backbone", fx["bb"], "--out", w / "r", "--size", "tiny",
+                  "--steps", "1", "--batch-size", "4", "--cache-dir", w / "cache", "--no-progress"]):
+        assert_refused_or_fine(args, [str(d)], [w, fx["bb"]])
+        for out in ("bb", "r", "cache"):
+            shutil.rmtree(w / out, ignore_errors=True)
 
 
 json_values = st.recursive(
@@ -322,6 +341,7 @@ def v21(tmp_path_factory):
 
 @settings(FUZZ, max_examples=10)
 @given(how=corruption)
+@example(how=("flip", 2766, 128))  # undecodable metadata (UnicodeDecodeError inside PyAV)
 def test_fuzz_mp4(fx, v21, how):
     from rsclviz.datasets.reader import open_dataset
 
@@ -564,3 +584,18 @@ def test_negative_seed_is_not_blamed_on_the_bundle(fx):
     msg = one_line(cli(["analyze", fx["bundle"], "--out", fx["work"] / "r", "--seed", "-1",
                         "--no-figures"]))
     assert str(fx["bundle"]) not in msg and "seed" in msg, msg
+
+
+def test_lerobot_processor_state_file_outside_the_checkpoint_is_refused(tmp_path):
+    from rsclviz.lerobot_policy import _check_processor_files
+
+    (tmp_path / "ck").mkdir()
+    (tmp_path / "x.safetensors").write_bytes(b"")
+    (tmp_path / "ck/policy_preprocessor.json").write_text(
+        json.dumps({"steps": [{"state_file": "../x.safetensors"}]}))
+    with pytest.raises(RsclvizError, match=r"names \.\./x\.safetensors, which is outside the checkpoint"):
+        _check_processor_files(tmp_path / "ck")
+    (tmp_path / "ck/s.safetensors").write_bytes(b"")
+    (tmp_path / "ck/policy_preprocessor.json").write_text(
+        json.dumps({"steps": [{"state_file": "s.safetensors"}]}))
+    _check_processor_files(tmp_path / "ck")

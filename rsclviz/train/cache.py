@@ -134,6 +134,7 @@ class FeatureCache:
             raise RsclvizError(f"{ds.root}: backbone expects cameras {cams}; dataset has {ds.cameras}")
         n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
         n_tok = backbone.num_tokens(len(cams))
+        made = [q for q in (path.parent, *path.parent.parents) if not q.exists()]
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
         try:
@@ -172,4 +173,9 @@ class FeatureCache:
                 shutil.rmtree(old, ignore_errors=True)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
+            for q in made:  # the cache root folders this build created (a damaged frame
+                try:        # found while encoding leaves nothing behind)
+                    q.rmdir()
+                except OSError:
+                    break
             raise
