@@ -97,21 +97,22 @@ class FeatureCache:
             return "missing"
         try:
             meta = json.loads(meta_p.read_text())
-        except (OSError, json.JSONDecodeError):
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
             return "unreadable meta.json"
-        if meta.get("key") != key or meta.get("format") != FORMAT:
+        if not isinstance(meta, dict) or meta.get("key") != key or meta.get("format") != FORMAT:
             return "stale (dataset or backbone changed)"
         for name in (TOKENS, ROWS):
             p = path / name
             if not p.is_file():
                 return f"{name} missing"
             try:
-                arr = np.load(p, mmap_mode="r")
-            except (ValueError, OSError) as e:
-                return f"{name} unreadable ({e})"
-            if list(arr.shape) != meta["shapes"][name]:
-                return f"{name} has shape {list(arr.shape)}, expected {meta['shapes'][name]}"
-            if _sha_file(p) != meta["sha256"][name]:
+                want, sha = list(meta["shapes"][name]), meta["sha256"][name]
+                arr = np.load(p, mmap_mode="r", allow_pickle=False)
+            except (ValueError, OSError, KeyError, TypeError, EOFError) as e:
+                return f"{name} unreadable ({' '.join(str(e).split())})"
+            if list(arr.shape) != want:
+                return f"{name} has shape {list(arr.shape)}, expected {want}"
+            if _sha_file(p) != sha:
                 return f"{name} checksum mismatch (corrupt)"
         return None
 
@@ -133,6 +134,7 @@ class FeatureCache:
             raise RsclvizError(f"{ds.root}: backbone expects cameras {cams}; dataset has {ds.cameras}")
         n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
         n_tok = backbone.num_tokens(len(cams))
+        made = [q for q in (path.parent, *path.parent.parents) if not q.exists()]
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
         try:
@@ -171,4 +173,9 @@ class FeatureCache:
                 shutil.rmtree(old, ignore_errors=True)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
+            for q in made:  # the cache root folders this build created (a damaged frame
+                try:        # found while encoding leaves nothing behind)
+                    q.rmdir()
+                except OSError:
+                    break
             raise
