@@ -20,7 +20,6 @@ cameras, sha256 of the weights).
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import re
 import zlib
