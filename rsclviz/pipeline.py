@@ -294,8 +294,10 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
 def aggregate_seeds(per_seed: dict[int, dict]) -> dict:
     """One report whose numbers are the mean over seeds, with `std` and the per-seed values.
 
-    Rows are matched by name; every numeric leaf `x` becomes the mean, and a sibling
-    `x_std` / `x_seeds` is added for the main values (CKNNA, accuracies).
+    Rows are matched by index (every seed's report lists the same representations in the same
+    order). The main values (CKNNA, CKNNA cross-episode, phase and scene accuracy) become the mean
+    over seeds with a sibling `value_std` (and `value_seeds`, except cross-episode); every other
+    field (intervals, nulls, chance levels) is the first seed's.
     """
     seeds = sorted(per_seed)
     base = json.loads(json.dumps(per_seed[seeds[0]], default=float))

@@ -1,7 +1,7 @@
 """The composed VLA: frozen backbone tokens -> adapter f_phi -> (h, w); projector g_psi(w) = z;
 DiT action decoder D_theta(h, state, noisy chunk, timestep) trained with flow matching.
 
-    vla = VLA(cfg, d_cond=backbone.d, n_tokens=..., state_stats=..., action_stats=...)
+    vla = VLA(cfg, d_cond=backbone.d, state_min=..., state_max=..., action_min=..., action_max=...)
     out = vla.embed(tokens)              # {"h": [B, N, d], "w": [B, d], "z": [B, 128]}
     loss = vla.flow_loss(h, state, actions, noise, s, mask)
     actions = vla.predict(tokens, state, generator)   # raw units [B, H, A], 4 Euler steps

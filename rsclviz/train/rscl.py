@@ -1,15 +1,15 @@
 """Robot State-aware Contrastive Loss (RS-CL) and its soft targets.
 
-    w = soft_targets("state", q=state_n, beta=1.0)          # [B, B], rows sum to 1
+    w = soft_targets("state", beta=1.0, state=state_n)      # [B, B], rows sum to 1
     loss = rscl_loss(z, z_aug, w, tau=0.2)
 
     logits_ij = cos(z_i, z~_j) / tau
-    w_ij      = softmax_j(-dist(q_i, q_j) / beta)
+    w_ij      = softmax_j(-dist(s_i, s_j) / beta)        (s: the normalised state, for "state")
     L_RSCL    = mean_i sum_j -w_ij log softmax_j(logits_ij)      (reduction="mean", the default)
               = sum_i  sum_j ...                               (reduction="sum": the paper's
                                                                 equation as written, B x mean)
 
-Soft targets (`soft_target`): "state" (Euclidean distance of the normalised proprioceptive
+Soft targets (`soft_targets(kind, ...)`, the config's `soft_target`): "state" (Euclidean distance of the normalised proprioceptive
 state; the default), "none" (identity targets: plain InfoNCE), "next_action" (Euclidean distance
 of the normalised next action a_t), "next_action_seq" (soft-DTW divergence, gamma = 10, between
 the normalised next action chunks).

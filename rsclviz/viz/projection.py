@@ -4,7 +4,8 @@
     xy = project(embeddings, method="pca", dim=2)          # float32 [N, 2], instant
     xyz = project(embeddings, method="umap", dim=3, seed=0) # cached after the first call
 
-- `pca`: exact, deterministic (centred SVD in float64; each axis' sign fixed so that its
+- `pca`: exact, deterministic (centred, float64: eigh of the d x d covariance when N >= d, SVD
+  of the data otherwise; each axis' sign fixed so that its
   largest-magnitude loading is positive); `seed` is ignored. Input with fewer than `dim`
   informative directions is padded with zero columns.
 - `umap`: umap-learn (`n_neighbors=15`, `min_dist=0.1`, euclidean, legacy 0.5.x layout
