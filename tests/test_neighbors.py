@@ -26,12 +26,12 @@ def test_cosine_high_dimension_matches_float64_ranking():
     assert np.array_equal(knn_graph(x, 10, "cosine", block=64).indices, ref)
 
 
-def test_exclude_and_restrict():
+def test_exclude_and_group():
     rng = np.random.default_rng(2)
     x = rng.normal(size=(300, 4))
     ep = np.repeat(np.arange(30), 10)
     grp = np.repeat(np.arange(3), 100)
-    g = knn_graph(x, 5, "euclidean", exclude=ep, restrict=grp, block=50)
+    g = knn_graph(x, 5, "euclidean", exclude=ep, group=grp, block=50)
     rows = np.repeat(np.arange(300), 5)
     cols = g.indices.ravel()
     assert np.all(ep[rows] != ep[cols]) and np.all(grp[rows] == grp[cols])
@@ -47,3 +47,18 @@ def test_too_few_admissible_candidates_is_an_error():
     x = np.random.default_rng(3).normal(size=(20, 3))
     with pytest.raises(ValueError, match="admissible"):
         knn_graph(x, 5, "cosine", exclude=np.repeat([0, 1], 10) * 0)
+
+
+def test_layout_and_row_order_do_not_change_the_graph():
+    # column-major input (it was ~20% slower) gives the same graph bit for bit, and a row
+    # permutation gives the permuted graph (the exact choice is independent of the sweep order)
+    rng = np.random.default_rng(5)
+    z = rng.normal(size=(600, 10))
+    x = np.tanh(z @ rng.normal(size=(10, 64))) + 0.5 * rng.normal(size=(600, 64))
+    g = knn_graph(x, 10, "cosine", block=128)
+    gf = knn_graph(np.asfortranarray(x), 10, "cosine", block=128)
+    assert np.array_equal(g.indices, gf.indices) and np.array_equal(g.scores, gf.scores)
+    perm = rng.permutation(600)
+    gp = knn_graph(x[perm], 10, "cosine", block=128)  # row i of x[perm] is row perm[i] of x
+    assert np.array_equal(perm[gp.indices], g.indices[perm])
+    assert np.array_equal(gp.scores, g.scores[perm])

@@ -69,7 +69,9 @@ def prepare(x: np.ndarray, metric: str) -> np.ndarray:
     """
     if metric not in METRICS:
         raise ValueError(f"unknown metric {metric!r}; expected one of {METRICS}")
-    x = np.asarray(x, dtype=np.float64)
+    # row-major whatever the input's layout: every later step (tile products, row gathers of
+    # `pair_scores`) reads whole rows; a column-major [N, 256] input cost ~20% more time
+    x = np.ascontiguousarray(x, dtype=np.float64)
     if metric == "cosine":
         norms = np.sqrt(np.einsum("ij,ij->i", x, x))
         return x / np.maximum(norms, 1e-12)[:, None]
@@ -123,15 +125,15 @@ def knn_graph(
     k: int,
     metric: str = "cosine",
     exclude: np.ndarray | None = None,
-    restrict: np.ndarray | None = None,
+    group: np.ndarray | None = None,
     block: int | None = None,
     prepared: bool = False,
 ) -> NeighborGraph:
     """Exact k-NN graph of the rows of x [N, d] (self excluded).
 
-    exclude  [N] labels, optional: j is never a neighbour of i when exclude[i] == exclude[j]
+    exclude  [N] ids, optional: j is never a neighbour of i when exclude[i] == exclude[j]
              (e.g. episode ids: cross-episode neighbours only).
-    restrict [N] labels, optional: j is a neighbour of i only when restrict[i] == restrict[j]
+    group    [N] ids, optional: j is a neighbour of i only when group[i] == group[j]
              (e.g. task groups).
     block    rows per block of the float32 candidate search (default: ~N/8, 512..4096); the result does
              not depend on it.
@@ -139,12 +141,12 @@ def knn_graph(
     """
     if metric not in METRICS:
         raise ValueError(f"unknown metric {metric!r}; expected one of {METRICS}")
-    xp = np.asarray(x, dtype=np.float64) if prepared else prepare(x, metric)
+    xp = np.ascontiguousarray(x, dtype=np.float64) if prepared else prepare(x, metric)
     n, d = xp.shape
     if k < 1 or k > n - 1:
         raise ValueError(f"k={k} needs 1 <= k <= N-1 = {n - 1}")
     ex = None if exclude is None else np.asarray(exclude)
-    rs = None if restrict is None else np.asarray(restrict)
+    rs = None if group is None else np.asarray(group)
     _check_enough_candidates(n, k, ex, rs)
 
     block = int(block or _default_block(n))
@@ -170,7 +172,7 @@ def _check_enough_candidates(n: int, k: int, ex: np.ndarray | None, rs: np.ndarr
     if ex is None and rs is None:
         return
     if ex is not None and len(ex) != n or rs is not None and len(rs) != n:
-        raise ValueError("exclude/restrict labels must have one entry per row")
+        raise ValueError("exclude/group ids must have one entry per row")
     if rs is None:
         _, ex_counts = np.unique(ex, return_counts=True)
         worst = n - int(ex_counts.max())
