@@ -78,7 +78,7 @@ def stages(bundle_path: Path, cache: Path) -> list[tuple[str, float]]:
               lambda: (cknna_from_graphs(ga, gb), null_from_graphs(ga, gb, b.episode)))
     timed("CKA", lambda: cka(b.embeddings, b.states))
     ph = timed("phase labels (DTW, incl. numba JIT)", lambda: phase_labels(b.states, b.episode, b.groups))
-    timed("phase KNN + bootstrap", lambda: knn_accuracy(b.embeddings, ph.labels, b.episode, within=b.groups))
+    timed("phase KNN + bootstrap", lambda: knn_accuracy(b.embeddings, ph.labels, b.episode, group=b.groups))
     timed("scene KNN + bootstrap", lambda: knn_accuracy(b.embeddings, b.scene, b.episode))
     rows = np.flatnonzero(b.task == "open the door")
     os.environ["RSCLVIZ_CACHE"] = str(cache)

@@ -60,11 +60,15 @@ def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, st
         b = reference_bundle(ds, kind, stride=stride, progress=progress)
         b.save(out / "bundles" / f"{kind}.npz")
         bundles.append(b)
-    report = build_report(bundles, Protocol(n_perm=n_perm, seed=seed))
+    from rsclviz.report import bundle_phases
+
+    protocol = Protocol(n_perm=n_perm, seed=seed)
+    phases = bundle_phases(bundles, protocol.n_phases)  # once, for the report and the figures
+    report = build_report(bundles, protocol, phases=phases)
     report["dataset"] = {"path": os.fspath(data), "episodes": ds.num_episodes,
                          "frames": ds.num_frames, "stride": stride, "generate_args": args.to_json()}
     write_report(out, report)
     from rsclviz.viz.figures import report_figures
 
-    report_figures(bundles, report, out, methods=projections, seed=seed)
+    report_figures(bundles, report, out, methods=projections, seed=seed, phases=phases)
     return report

@@ -248,12 +248,16 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
     # 6. analysis
     from rsclviz.bundle import Bundle
 
+    from rsclviz.report import bundle_phases
+
     protocol = Protocol(n_perm=cfg.n_perm, seed=cfg.seeds[0])
+    loaded = {seed: [Bundle.load(p) for _, p in named[seed]] + [Bundle.load(proprio)] for seed in cfg.seeds}
+    # task phases once for all bundles (they share the dataset's states): report, figures, viewer
+    flat = iter(bundle_phases([b for s in cfg.seeds for b in loaded[s]], protocol.n_phases))
+    phases = {s: [next(flat) for _ in loaded[s]] for s in cfg.seeds}
     per_seed = {}
     for seed in cfg.seeds:
-        bundles = [Bundle.load(p) for _, p in named[seed]] + [Bundle.load(proprio)]
-        rep = build_report(bundles, protocol)
-        per_seed[seed] = rep
+        per_seed[seed] = build_report(loaded[seed], protocol, phases=phases[seed])
     report = per_seed[cfg.seeds[0]] if len(cfg.seeds) == 1 else aggregate_seeds(per_seed)
     titles = {"action_only": "action prediction only", "rscl": "RS-CL"}
     for row in report["representations"]:
@@ -271,8 +275,9 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
         if summ.is_file():
             report["pipeline"].setdefault("training", {})[f"{kind}-seed{seed}"] = json.loads(summ.read_text())
     write_report(out, report)
-    first = [Bundle.load(p) for _, p in named[cfg.seeds[0]]] + [Bundle.load(proprio)]
-    report_figures(first, per_seed[cfg.seeds[0]], out, methods=cfg.projections, seed=cfg.seeds[0])
+    first = loaded[cfg.seeds[0]]
+    report_figures(first, per_seed[cfg.seeds[0]], out, methods=cfg.projections, seed=cfg.seeds[0],
+                   phases=phases[cfg.seeds[0]])
 
     # 7. Rerun recording (the viewer), when available
     from rsclviz.viz import require_rerun
@@ -285,7 +290,8 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
         from rsclviz.viz import viewer
 
         rrd = out / "viewer.rrd"
-        view = viewer.prepare(first, dataset=ds, report=per_seed[cfg.seeds[0]], seed=cfg.seeds[0])
+        view = viewer.prepare(first, dataset=ds, report=per_seed[cfg.seeds[0]], seed=cfg.seeds[0],
+                              n_phases=protocol.n_phases, phases=phases[cfg.seeds[0]])
         viewer.save_recording(view, rrd)
         log(f"[ok]   viewer: {rrd}")
     return report

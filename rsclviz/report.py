@@ -26,9 +26,9 @@ from rsclviz.bundle import Bundle
 from rsclviz.errors import RsclvizError
 from rsclviz.io import write_json, write_text
 from rsclviz.metrics.cknna import cka, cknna_from_graphs, mutual_knn_from_graphs, null_from_graphs
-from rsclviz.metrics.knn import knn_accuracy
+from rsclviz.metrics.knn import phase_accuracy, scene_accuracy
 from rsclviz.metrics.neighbors import knn_graph
-from rsclviz.metrics.phase import phase_labels
+from rsclviz.metrics.phase import PhaseLabels, phase_labels
 
 SCHEMA = "rsclviz.report/1"
 
@@ -80,7 +80,7 @@ def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol,
         ga = knn_graph(a, k, "cosine", exclude=excl)
         gb = _memo(cache, _states_key(b, episode, "graph", k, label),
                    lambda excl=excl: knn_graph(b, k, "cosine", exclude=excl))
-        res = cknna_from_graphs(ga, gb, excluded=excl is not None)
+        res = cknna_from_graphs(ga, gb, cross_episode=excl is not None)
         entry = {"value": res.value, "ties_embeddings": res.ties_a, "ties_states": res.ties_b}
         if excl is None or mode == "episode":
             null = null_from_graphs(ga, gb, episode, n_perm=p.n_perm, mode=mode, seed=p.seed)
@@ -95,6 +95,26 @@ def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol,
     return out
 
 
+def bundle_phases(bundles: list[Bundle], n_phases: int = 32) -> list[PhaseLabels]:
+    """`phase_labels` of each bundle, computed once per distinct (states, episode, groups):
+    bundles of one dataset share their states, so an analysis aligns them (DTW) once and hands
+    the labels to the report (`build_report(phases=...)`), the figures and the viewer."""
+    done: dict[tuple, PhaseLabels] = {}
+    out = []
+    for b in bundles:
+        key = tuple((a.dtype.str, a.shape, a.tobytes())
+                    for a in map(np.ascontiguousarray, (b.states, b.episode, b.groups)))
+        if key not in done:
+            try:
+                done[key] = phase_labels(b.states, b.episode, b.groups, n_phases)
+            except ValueError as e:
+                if isinstance(e, RsclvizError):
+                    raise
+                raise RsclvizError(f"{b.source or b.name}: {e}") from None
+        out.append(done[key])
+    return out
+
+
 def check_measurable(bundle: Bundle, protocol: Protocol) -> None:
     """Fail fast (RsclvizError) on bundles the measures cannot use, before any work starts."""
     bundle.require(protocol.k_cknna, "--k-cknna")
@@ -105,11 +125,13 @@ def check_measurable(bundle: Bundle, protocol: Protocol) -> None:
 
 
 def measure_bundle(bundle: Bundle, protocol: Protocol = Protocol(),
-                   status: Callable[[str], None] | None = None, cache: dict | None = None) -> dict:
+                   status: Callable[[str], None] | None = None, cache: dict | None = None,
+                   phases: PhaseLabels | None = None) -> dict:
     """All measures for one bundle (see module doc); raises RsclvizError on unusable input.
 
     cache: an optional dict shared across calls, so bundles with the same states (all rows of
-    one dataset) reuse the states' neighbour graphs and phase labels."""
+    one dataset) reuse the states' neighbour graphs and phase labels. phases: the bundle's
+    task-phase labels when the caller already has them (`bundle_phases`)."""
     say = status or (lambda _msg: None)
     p = protocol
     check_measurable(bundle, p)
@@ -118,16 +140,16 @@ def measure_bundle(bundle: Bundle, protocol: Protocol = Protocol(),
         ck = _cknna_block(bundle.embeddings, bundle.states, bundle.episode, p, cache)
         say("task phases (DTW)")
         groups = bundle.groups
-        phases = _memo(cache, _states_key(bundle.states, bundle.episode, groups.tobytes(), p.n_phases),
-                       lambda: phase_labels(bundle.states, bundle.episode, groups, p.n_phases))
+        if phases is None:
+            phases = _memo(cache, _states_key(bundle.states, bundle.episode, groups.tobytes(), p.n_phases),
+                           lambda: phase_labels(bundle.states, bundle.episode, groups, p.n_phases))
         say("phase KNN")
-        pa = knn_accuracy(bundle.embeddings, phases.labels, bundle.episode, k=p.k_knn,
-                          metric=p.knn_metric, within=groups, n_boot=p.n_boot, seed=p.seed)
+        knn = dict(k=p.k_knn, metric=p.knn_metric, n_boot=p.n_boot, seed=p.seed)
+        pa = phase_accuracy(bundle, n_phases=p.n_phases, phases=phases, **knn)
         sa = None
         if bundle.scene is not None:
             say("scene KNN")
-            sa = knn_accuracy(bundle.embeddings, bundle.scene, bundle.episode, k=p.k_knn,
-                              metric=p.knn_metric, n_boot=p.n_boot, seed=p.seed)
+            sa = scene_accuracy(bundle, **knn)
     except ValueError as e:  # measure-level input problems (too few candidates, ...)
         if isinstance(e, RsclvizError):
             raise
@@ -149,14 +171,20 @@ def measure_bundle(bundle: Bundle, protocol: Protocol = Protocol(),
 
 
 def build_report(bundles: list[Bundle], protocol: Protocol = Protocol(),
-                 status: Callable[[str], None] | None = None) -> dict:
-    """Report dict for several bundles (names made unique in input order)."""
+                 status: Callable[[str], None] | None = None,
+                 phases: list[PhaseLabels] | None = None) -> dict:
+    """Report dict for several bundles (names made unique in input order).
+
+    phases: each bundle's task-phase labels when the caller computed them for other uses too
+    (`bundle_phases(bundles, protocol.n_phases)`: the figures and the viewer take the same)."""
+    if phases is not None and len(phases) != len(bundles):
+        raise ValueError(f"phases: {len(phases)} entries for {len(bundles)} bundles")
     names: dict[str, int] = {}
     rows = []
     cache: dict = {}
-    for b in bundles:
+    for i, b in enumerate(bundles):
         row = measure_bundle(b, protocol, status=(lambda m, n=b.name: status(f"{n}: {m}")) if status else None,
-                             cache=cache)
+                             cache=cache, phases=None if phases is None else phases[i])
         base = row["name"]
         names[base] = names.get(base, 0) + 1
         if names[base] > 1:

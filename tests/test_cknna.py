@@ -98,7 +98,7 @@ def test_permutation_null():
     r = cknna_null(a, b_indep, 10, episode=ep, n_perm=60)
     assert r.p_value > 0.05 and abs(r.null_mean - r.value) < 0.05
     # truly aligned data is far above the null, also with same-episode neighbours excluded
-    r = cknna_null(a, b_aligned, 10, episode=ep, n_perm=60, exclude=True)
+    r = cknna_null(a, b_aligned, 10, episode=ep, n_perm=60, cross_episode=True)
     assert r.p_value == pytest.approx(1 / 61) and r.value > r.null_mean + 0.3
     assert r.value == pytest.approx(cknna(a, b_aligned, 10, exclude=ep).value, rel=1e-12)
     # sample mode

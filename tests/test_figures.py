@@ -45,3 +45,19 @@ def test_task_rows_default_and_errors(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
     assert main(["analyze", str(tmp_path / "a.npz"), "--out", str(tmp_path / "r"),
                  "--projections", "isomap"]) == 2
+
+
+def test_analyze_aligns_each_distinct_states_once(tmp_path, monkeypatch):
+    # the report and the figures share the task phases: DTW runs once per distinct states,
+    # here once for two bundles of the same states (it ran twice per bundle before)
+    import rsclviz.metrics.phase as phase
+
+    calls = []  # one minmax_normalise per phase_labels call, whoever imported it
+    real = phase.minmax_normalise
+    monkeypatch.setattr(phase, "minmax_normalise", lambda x: calls.append(1) or real(x))
+    monkeypatch.setenv("RSCLVIZ_CACHE", str(tmp_path / "cache"))
+    make_bundle(tmp_path / "a.npz")
+    make_bundle(tmp_path / "b.npz", seed=0)
+    assert main(["analyze", str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), "--out", str(tmp_path / "rep"),
+                 "--projections", "pca", "--n-perm", "5", "--n-boot", "10"]) == 0
+    assert len(calls) == 1

@@ -48,7 +48,7 @@ def test_within_groups_matches_independent_implementation():
     rng = np.random.default_rng(1)
     x, y, episode = make_data(rng, n_ep=16)
     within = (episode % 2).astype(int)
-    r = knn_accuracy(x, y, episode, k=3, within=within)
+    r = knn_accuracy(x, y, episode, k=3, group=within)
     assert np.array_equal(r.predictions, sklearn_cross_episode_predictions(x, y, episode, 3, within))
 
 

@@ -145,7 +145,10 @@ def analyze(
             progress.update(task, info=msg)
             progress.advance(task)
 
-        report = build_report(bundles, protocol, status=status)
+        from rsclviz.report import bundle_phases
+
+        phases = bundle_phases(bundles, protocol.n_phases)  # once: the report and the figures share them
+        report = build_report(bundles, protocol, status=status, phases=phases)
         progress.update(task, completed=stages_per * len(bundles), info="done")
     from rsclviz.io import staged_outputs
 
@@ -158,7 +161,7 @@ def analyze(
             from rsclviz.viz.figures import report_figures
 
             paths = report_figures(bundles, report, stage, methods=methods, task=figure_task,
-                                   seed=seed, n_phases=phases)
+                                   seed=seed, phases=phases)
     typer.echo(render_markdown(report))
     typer.echo(f"wrote {out / 'report.json'} and {out / 'report.md'}")
     if paths:

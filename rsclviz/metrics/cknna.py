@@ -45,8 +45,8 @@ class Edges:
 @dataclass(frozen=True)
 class CKNNAResult:
     """value: CKNNA; k; ties_a / ties_b: rows with a tie at the k-th place in each graph;
-    hsic_ab, hsic_aa, hsic_bb: the three HSIC terms; excluded: whether same-group neighbours
-    were excluded."""
+    hsic_ab, hsic_aa, hsic_bb: the three HSIC terms; cross_episode: whether same-episode (same
+    `exclude` id) neighbours were excluded."""
 
     value: float
     k: int
@@ -55,7 +55,7 @@ class CKNNAResult:
     hsic_ab: float
     hsic_aa: float
     hsic_bb: float
-    excluded: bool = False
+    cross_episode: bool = False
 
     def __float__(self) -> float:
         return float(self.value)
@@ -170,11 +170,11 @@ def cknna(a: np.ndarray, b: np.ndarray, k: int = 10, eps: float = EPS,
     a, b = _check_pair(a, b, k)
     ga = knn_graph(a, k, "cosine", exclude=exclude, block=block)
     gb = knn_graph(b, k, "cosine", exclude=exclude, block=block)
-    return cknna_from_graphs(ga, gb, eps=eps, excluded=exclude is not None)
+    return cknna_from_graphs(ga, gb, eps=eps, cross_episode=exclude is not None)
 
 
 def cknna_from_graphs(ga: NeighborGraph, gb: NeighborGraph, eps: float = EPS,
-                      excluded: bool = False) -> CKNNAResult:
+                      cross_episode: bool = False) -> CKNNAResult:
     """CKNNA from two precomputed cosine k-NN graphs (same N and k)."""
     if ga.n != gb.n or ga.k != gb.k:
         raise ValueError("graphs must have the same N and k")
@@ -182,7 +182,7 @@ def cknna_from_graphs(ga: NeighborGraph, gb: NeighborGraph, eps: float = EPS,
     haa = hsic_unbiased_edges(_edges_self(ga))
     hbb = hsic_unbiased_edges(_edges_self(gb))
     return CKNNAResult(value=_ratio(hab, haa, hbb, eps), k=ga.k, ties_a=ga.ties, ties_b=gb.ties,
-                       hsic_ab=hab, hsic_aa=haa, hsic_bb=hbb, excluded=excluded)
+                       hsic_ab=hab, hsic_aa=haa, hsic_bb=hbb, cross_episode=cross_episode)
 
 
 def _episode_permutation(episode: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -236,22 +236,23 @@ def null_from_graphs(ga: NeighborGraph, gb: NeighborGraph, episode: np.ndarray |
 
 
 def cknna_null(a: np.ndarray, b: np.ndarray, k: int = 10, episode: np.ndarray | None = None,
-               n_perm: int = 200, mode: str = "episode", exclude: bool = False,
+               n_perm: int = 200, mode: str = "episode", cross_episode: bool = False,
                seed: int = 0, eps: float = EPS, block: int | None = None) -> NullResult:
     """Permutation null for CKNNA(a, b): shuffle the pairing between a and b.
 
     mode "episode" (default): whole episodes of b are mapped onto other episodes of equal length
     (frame order kept), the honest null for trajectory data; "sample": rows of b are shuffled
     freely. The neighbour graphs are computed once and only relabelled, and HSIC(K, K), HSIC(L, L)
-    are permutation invariant, so each permutation costs O(N k). With `exclude`, same-episode
-    neighbours are excluded (needs mode "episode", which keeps the episode partition intact).
+    are permutation invariant, so each permutation costs O(N k). With `cross_episode`, same-episode
+    neighbours are excluded (`exclude=episode`; needs mode "episode", which keeps the episode
+    partition intact).
     """
     a, b = _check_pair(a, b, k)
     ep = None if episode is None else np.asarray(episode)
     _check_null_mode(mode, ep)
-    if exclude and mode != "episode":
-        raise ValueError("exclude=True needs mode='episode' (a free shuffle mixes episodes)")
-    excl = ep if exclude else None
+    if cross_episode and mode != "episode":
+        raise ValueError("cross_episode=True needs mode='episode' (a free shuffle mixes episodes)")
+    excl = ep if cross_episode else None
     ga = knn_graph(a, k, "cosine", exclude=excl, block=block)
     gb = knn_graph(b, k, "cosine", exclude=excl, block=block)
     return null_from_graphs(ga, gb, ep, n_perm=n_perm, mode=mode, seed=seed, eps=eps)

@@ -2,7 +2,7 @@
 
 Protocol (the RS-CL paper's cross-scene KNN, made explicit): a sample is classified by the
 majority label of its k nearest neighbours taken only from OTHER episodes (optionally only from
-the same `within` group, e.g. the same task); vote ties go to the label of the nearer neighbour.
+the same `group`, e.g. the same task); vote ties go to the label of the nearer neighbour.
 In rsclviz's analysis datasets every execution is in a different scene, so no sample can be
 classified by its own trajectory's neighbours. Never split by frame: a random frame split scores
 ~100% on data with no signal at all, because consecutive frames are near-duplicates.
@@ -81,11 +81,11 @@ def _bootstrap_ci(correct: np.ndarray, episode_idx: np.ndarray, n_boot: int, see
 
 
 def knn_accuracy(features: np.ndarray, labels: np.ndarray, episode: np.ndarray, k: int = 5,
-                 metric: str = "euclidean", within: np.ndarray | None = None,
+                 metric: str = "euclidean", group: np.ndarray | None = None,
                  n_boot: int = 1000, seed: int = 0, block: int | None = None) -> KNNResult:
     """Cross-episode KNN accuracy of `labels` [N] (int or str) from `features` [N, d].
 
-    episode [N]: neighbours never come from the sample's own episode. within [N], optional:
+    episode [N]: neighbours never come from the sample's own episode. group [N], optional:
     neighbours only come from the same group (e.g. task). metric: "euclidean" (default) or
     "cosine".
     """
@@ -95,8 +95,8 @@ def knn_accuracy(features: np.ndarray, labels: np.ndarray, episode: np.ndarray, 
     n = len(x)
     if x.ndim != 2:
         raise ValueError(f"features must be 2-D [N, d], got shape {x.shape}")
-    if len(labels) != n or len(episode) != n or within is not None and len(within) != n:
-        raise ValueError("features, labels, episode (and within) must have the same length")
+    if len(labels) != n or len(episode) != n or group is not None and len(group) != n:
+        raise ValueError("features, labels, episode (and group) must have the same length")
     if not np.all(np.isfinite(x)):
         raise ValueError("features must be finite (found NaN or inf)")
     if metric not in ("euclidean", "cosine"):
@@ -105,10 +105,10 @@ def knn_accuracy(features: np.ndarray, labels: np.ndarray, episode: np.ndarray, 
     n_episodes = int(episode_idx.max()) + 1 if n else 0
     if n_episodes < 2:
         raise ValueError(f"cross-episode KNN needs at least 2 episodes (got {n_episodes})")
-    group_idx = np.zeros(n, dtype=np.int64) if within is None else np.unique(within, return_inverse=True)[1]
+    group_idx = np.zeros(n, dtype=np.int64) if group is None else np.unique(group, return_inverse=True)[1]
     classes, y = np.unique(labels, return_inverse=True)
 
-    graph = knn_graph(x, k, metric, exclude=episode_idx, restrict=None if within is None else group_idx,
+    graph = knn_graph(x, k, metric, exclude=episode_idx, group=None if group is None else group_idx,
                       block=block)
     pred = vote(y[graph.indices])
     correct = pred == y
@@ -123,15 +123,20 @@ def knn_accuracy(features: np.ndarray, labels: np.ndarray, episode: np.ndarray, 
 
 
 def phase_accuracy(bundle, k: int = 5, n_phases: int = 32, metric: str = "euclidean",
-                   n_boot: int = 1000, seed: int = 0) -> KNNResult:
+                   n_boot: int = 1000, seed: int = 0, phases=None) -> KNNResult:
     """Task-phase KNN accuracy of a `Bundle`: DTW phase labels from its states, neighbours from
-    other episodes of the same group."""
+    other episodes of the same group. phases: the bundle's `PhaseLabels` when already computed
+    (`rsclviz.metrics.phase.bundle_phases`), else they are computed here."""
     from rsclviz.metrics.phase import phase_labels
 
     groups = bundle.groups
-    labels = phase_labels(bundle.states, bundle.episode, groups, n_phases).labels
-    return knn_accuracy(bundle.embeddings, labels, bundle.episode, k=k, metric=metric,
-                        within=groups, n_boot=n_boot, seed=seed)
+    if phases is None:
+        phases = phase_labels(bundle.states, bundle.episode, groups, n_phases)
+    elif phases.n_phases != n_phases or len(phases.labels) != bundle.n:
+        raise ValueError(f"phases were computed with n_phases={phases.n_phases} for "
+                         f"{len(phases.labels)} samples, not n_phases={n_phases} for {bundle.n}")
+    return knn_accuracy(bundle.embeddings, phases.labels, bundle.episode, k=k, metric=metric,
+                        group=groups, n_boot=n_boot, seed=seed)
 
 
 def scene_accuracy(bundle, k: int = 5, metric: str = "euclidean", n_boot: int = 1000,

@@ -105,3 +105,4 @@ def phase_labels(states: np.ndarray, episode: np.ndarray, group: np.ndarray | No
             progress[rows[e]] = align_progress(s, x[rows[ref]])
     labels = np.minimum(np.floor(progress * n_phases), n_phases - 1).astype(np.int64)
     return PhaseLabels(labels=labels, progress=progress, reference=reference, n_phases=n_phases)
+

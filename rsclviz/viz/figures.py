@@ -181,15 +181,15 @@ def measures_figure(report: dict, path: str | os.PathLike) -> list[Path]:
 
 def report_figures(bundles: list, report: dict, out_dir: str | os.PathLike,
                    methods: tuple[str, ...] = ("tsne", "umap"), task: str | None = None,
-                   seed: int = 0, n_phases: int = 32) -> list[Path]:
+                   seed: int = 0, *, phases: list) -> list[Path]:
     """All figures of a report: `measures` bars, and per projection method a trajectory figure
     coloured by task progress and one coloured by scene family, for one task group.
 
     task: the task whose episodes are drawn (a `task` string or a `group` id as text); default:
     the first task containing "door" (the paper's analysis task) else the first group.
-    Projections come from `rsclviz.viz.projection.project` (seeded, cached on disk).
+    Projections come from `rsclviz.viz.projection.project` (seeded, cached on disk). phases:
+    each bundle's `PhaseLabels`, the ones the report used (`rsclviz.report.bundle_phases`).
     """
-    from rsclviz.metrics.phase import phase_labels
     from rsclviz.viz.projection import project
 
     out = Path(out_dir)
@@ -199,14 +199,9 @@ def report_figures(bundles: list, report: dict, out_dir: str | os.PathLike,
     label = {"tsne": "t-SNE", "umap": "UMAP", "pca": "PCA"}
     first = bundles[0]
     task_rows(first, task)  # validate the choice before any projection work
-    # task progress per bundle, computed once (bundles of one dataset share their states)
-    progress_of: dict[bytes, np.ndarray] = {}
-    progress = []
-    for b in bundles:
-        key = b.states.tobytes() + b.episode.tobytes() + b.groups.tobytes()
-        if key not in progress_of:
-            progress_of[key] = phase_labels(b.states, b.episode, b.groups, n_phases).progress
-        progress.append(progress_of[key])
+    if len(phases) != len(bundles):
+        raise ValueError(f"phases: {len(phases)} entries for {len(bundles)} bundles")
+    progress = [ph.progress for ph in phases]
     for method in methods:
         panels = []
         for b, r, prog in zip(bundles, report["representations"], progress):

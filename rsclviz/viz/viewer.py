@@ -259,8 +259,8 @@ def _episode_markdown(e: int, task: str, scene: str | None, meta: dict, n_sample
 
 
 def _phases(b: Bundle, n_phases: int) -> np.ndarray:
-    """DTW task-phase labels [n] of a bundle (`phase_labels`), cached on disk like projections:
-    tslearn's DTW is JIT-compiled anew in every process (~15 s)."""
+    """DTW task-phase labels [n] of a bundle (`phase_labels`), cached on disk like projections
+    (a `view` of large bundles need not align them again), for callers that have none at hand."""
     from rsclviz.metrics.phase import phase_labels
     from rsclviz.viz.projection import cached_array
 
@@ -314,12 +314,15 @@ def _read_cameras(dataset: Any, episode: np.ndarray, frame: np.ndarray, cameras:
 def prepare(bundles: list[Bundle], dataset: Any = None, report: dict | None = None,
             projection: str = "pca", n_phases: int = 32, seed: int = 0,
             cameras: list[str] | None = None, jpeg_quality: int = 75, window: int = 100,
-            progress: bool = False, status: Callable[[str], None] | None = None) -> ViewData:
+            progress: bool = False, status: Callable[[str], None] | None = None,
+            phases: list | None = None) -> ViewData:
     """Compute what a recording shows (projections, phases, camera JPEGs, texts).
 
     dataset: an opened `rsclviz.datasets.reader.Dataset` (the bundles' `episode` are its
     episode indices and `frame` its frame indices) or None (no camera panels). cameras: a
     subset of the dataset's cameras (default: all). report: a loaded report.json (metrics).
+    phases: each bundle's `PhaseLabels` when the caller has them (`rsclviz.report.bundle_phases`,
+    as the report used); else they come from the on-disk cache or are computed.
     """
     from rsclviz.viz.projection import project
 
@@ -360,12 +363,15 @@ def prepare(bundles: list[Bundle], dataset: Any = None, report: dict | None = No
     if len(eps_order) > 65535:
         raise RsclvizError(f"view: {len(eps_order)} episodes is more than the 65535 class ids")
 
+    if phases is not None and (len(phases) != len(bundles)
+                               or any(p.n_phases != n_phases for p in phases)):
+        raise ValueError(f"phases: need {len(bundles)} entries computed with n_phases={n_phases}")
     views = []
-    for b, key, idx in zip(bundles, keys, per):
+    for i, (b, key, idx) in enumerate(zip(bundles, keys, per)):
         say(f"{b.name}: {projection} projection")
         pos = project(b.embeddings, method=projection, dim=3, seed=seed)
         say(f"{b.name}: task phases")
-        ph = _phases(b, n_phases)
+        ph = _phases(b, n_phases) if phases is None else phases[i].labels
         classes = {"phase": ph.astype(np.uint16),
                    "episode": np.array([ep_id[int(e)] for e in b.episode], np.uint16)}
         if b.scene is not None:
