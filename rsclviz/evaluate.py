@@ -28,7 +28,6 @@ episode: seed, family, variant, success, length.
 from __future__ import annotations
 
 import contextlib
-import math
 import multiprocessing as mp
 import os
 from dataclasses import asdict, dataclass
@@ -55,15 +54,15 @@ class EvalEpisode:
     seed: int
 
 
-def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion."""
+def wilson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval (default 95%) of a binomial proportion (scipy's binomtest);
+    (0, 1) when there are no trials."""
     if n == 0:
         return (0.0, 1.0)
-    p = successes / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return (float(ci.low), float(ci.high))
 
 
 def _check_request(task: str, episodes: int) -> None:
