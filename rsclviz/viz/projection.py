@@ -4,8 +4,8 @@
     xy = project(embeddings, method="pca", dim=2)          # float32 [N, 2], instant
     xyz = project(embeddings, method="umap", dim=3, seed=0) # cached after the first call
 
-- `pca`: exact, deterministic (scikit-learn, float64: eigh of the d x d covariance when N >= d,
-  SVD of the data otherwise; each axis' sign fixed so that its
+- `pca`: exact, deterministic (centred, float64: eigh of the d x d covariance when N >= d, SVD
+  of the data otherwise; each axis' sign fixed so that its
   largest-magnitude loading is positive); `seed` is ignored. Input with fewer than `dim`
   informative directions is padded with zero columns.
 - `umap`: umap-learn (`n_neighbors=15`, `min_dist=0.1`, euclidean, legacy 0.5.x layout
@@ -198,18 +198,22 @@ def cached_array(name: str, inputs: list[np.ndarray], params: dict[str, Any],
 
 
 def _pca(x: np.ndarray, dim: int) -> np.ndarray:
-    """scikit-learn's exact PCA: the d x d covariance's eigh when N >= d (2.8 s at 4415 x 2048,
-    a third of a full SVD's 8.4 s), the SVD of the data otherwise; sklearn >= 1.5 signs each
-    component so that its largest-magnitude loading is positive."""
-    from sklearn.decomposition import PCA
-
-    x64 = x.astype(np.float64)
-    n, d = x64.shape
+    # Hand-written on purpose: scikit-learn's same computation (PCA svd_solver="covariance_eigh",
+    # components signed by their largest loading) needs scikit-learn >= 1.5, and Isaac-GR00T pins
+    # 1.4.2, whose only exact solver is a full SVD: 8.4 s vs 2.8 s here at 4415 x 2048 (float64,
+    # one thread), with signs taken from U instead. Values agree with 1.5's to 2e-13.
+    xc = x.astype(np.float64) - x.astype(np.float64).mean(axis=0)
+    n, d = xc.shape
     k = min(dim, n, d)
-    if n < 2:  # one sample: centred, it is the origin
-        return np.zeros((n, dim))
-    pca = PCA(n_components=k, svd_solver="covariance_eigh" if d <= n else "full").fit(x64)
-    y = (x64 - pca.mean_) @ pca.components_.T
+    if d <= n:  # eigen-decomposition of the d x d covariance: cheap for N >> d
+        w, v = np.linalg.eigh(xc.T @ xc)
+        comps = v[:, np.argsort(w)[::-1][:k]].T
+    else:
+        _, _, vt = np.linalg.svd(xc, full_matrices=False)
+        comps = vt[:k]
+    big = np.argmax(np.abs(comps), axis=1)
+    comps = comps * np.sign(comps[np.arange(k), big])[:, None]
+    y = xc @ comps.T
     if k < dim:
         y = np.concatenate([y, np.zeros((n, dim - k))], axis=1)
     return y
