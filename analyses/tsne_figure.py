@@ -13,6 +13,7 @@ def main() -> None:
     args = ap.parse_args()
     rep = load_report(args.run)
     from rsclviz.bundle import Bundle
+    from rsclviz.report import bundle_phases
     from rsclviz.viz.figures import report_figures
 
     seed = (rep.get("seeds") or [args.seed])[0]
@@ -20,7 +21,9 @@ def main() -> None:
     bundles = [Bundle.load(args.run / "bundles" / f"{k}-seed{seed}.npz") for k, _ in keep]
     rows = {r["name"]: r for r in rep["representations"]}
     sub = {**rep, "representations": [rows[n] for _, n in keep]}
-    paths = report_figures(bundles, sub, args.out / "tsne", methods=(args.method,), seed=args.seed)
+    phases = bundle_phases(bundles, rep["protocol"]["n_phases"])
+    paths = report_figures(bundles, sub, args.out / "tsne", methods=(args.method,), seed=args.seed,
+                           phases=phases)
     print("wrote", ", ".join(str(p) for p in paths if "progress" in p.name or "scene" in p.name))
 
 
