@@ -45,6 +45,19 @@ def _downsample(images: np.ndarray, size: int) -> np.ndarray:
     return x.mean(axis=(2, 4)) / 255.0
 
 
+def strided_episodes(dataset, stride: int, episodes: Iterable[int] | None = None, label: str = "",
+                     progress: bool = False, **load):
+    """(episode index, sample rows, its Episode with only those frames loaded) for every selected
+    episode (default: all), rows = every `stride`-th frame: the loop each extraction shares.
+    `load`: `Dataset.load_episode` keywords (images, cameras)."""
+    from rsclviz.progress import track
+
+    eps = list(dataset.episode_indices if episodes is None else episodes)
+    for i in track(eps, label, enabled=progress):
+        rows = np.arange(0, dataset.episode_length(i), stride)
+        yield i, rows, dataset.load_episode(i, frames=rows, **load)
+
+
 def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[int] | None = None,
                      pixel_size: int = 8, progress: bool = False) -> Bundle:
     """A bundle of reference embeddings ("proprio" or "pixels") from an opened dataset.
@@ -53,22 +66,18 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
     pixels: d = views * pixel_size^2 * 3), states [N, s], episode, frame, scene (family name
     when the dataset has rsclviz metadata), task, group (by task name) and provenance.
     """
-    from rsclviz.progress import track
-
     if kind not in REFERENCES:
         raise RsclvizError(f"unknown reference {kind!r}; expected one of {REFERENCES}")
     if stride < 1:
         raise RsclvizError(f"--stride must be >= 1, got {stride}")
     if STATE_KEY not in dataset.feature_keys:
         raise RsclvizError(f"{dataset.root}: no {STATE_KEY!r} feature (found {dataset.feature_keys})")
-    eps = list(dataset.episode_indices if episodes is None else episodes)
     want_images = kind == "pixels"
     if want_images and not dataset.cameras:
         raise RsclvizError(f"{dataset.root}: no camera features for the pixels reference")
     acc = SampleRows(dataset)
-    for i in track(eps, f"{kind} bundle", enabled=progress):
-        rows = np.arange(0, dataset.episode_length(i), stride)
-        ep = dataset.load_episode(i, images=want_images, frames=rows)  # images: the strided frames only
+    for i, rows, ep in strided_episodes(dataset, stride, episodes, f"{kind} bundle", progress,
+                                        images=want_images):
         if want_images:
             views = [_downsample(ep.images[c], pixel_size).reshape(len(rows), -1)
                      for c in dataset.cameras]
@@ -302,7 +311,6 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
 
     import torch
 
-    from rsclviz.progress import track
     from rsclviz.train.checkpoint import load_policy
 
     if layer not in LAYERS:
@@ -318,13 +326,11 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     missing = [c for c in cams if c not in dataset.cameras]
     if missing:
         raise RsclvizError(f"{dataset.root}: lacks the camera(s) {missing} the policy was trained on")
-    eps = list(dataset.episode_indices if episodes is None else episodes)
     acc = SampleRows(dataset)
     policy.vla.eval()
     with torch.inference_mode():
-        for i in track(eps, f"extract {layer}", enabled=progress):
-            rows = np.arange(0, dataset.episode_length(i), stride)
-            ep = dataset.load_episode(i, images=True, cameras=cams, frames=rows)  # strided frames only
+        for i, rows, ep in strided_episodes(dataset, stride, episodes, f"extract {layer}", progress,
+                                            images=True, cameras=cams):
             chunks = []
             for s0 in range(0, len(rows), batch_size):
                 r = rows[s0:s0 + batch_size]
