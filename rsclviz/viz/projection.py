@@ -4,7 +4,8 @@
     xy = project(embeddings, method="pca", dim=2)          # float32 [N, 2], instant
     xyz = project(embeddings, method="umap", dim=3, seed=0) # cached after the first call
 
-- `pca`: exact, deterministic (centred SVD in float64; each axis' sign fixed so that its
+- `pca`: exact, deterministic (centred, float64: eigh of the d x d covariance when N >= d, SVD
+  of the data otherwise; each axis' sign fixed so that its
   largest-magnitude loading is positive); `seed` is ignored. Input with fewer than `dim`
   informative directions is padded with zero columns.
 - `umap`: umap-learn (`n_neighbors=15`, `min_dist=0.1`, euclidean, legacy 0.5.x layout
@@ -197,6 +198,10 @@ def cached_array(name: str, inputs: list[np.ndarray], params: dict[str, Any],
 
 
 def _pca(x: np.ndarray, dim: int) -> np.ndarray:
+    # Hand-written on purpose: scikit-learn's same computation (PCA svd_solver="covariance_eigh",
+    # components signed by their largest loading) needs scikit-learn >= 1.5, and Isaac-GR00T pins
+    # 1.4.2, whose only exact solver is a full SVD: 8.4 s vs 2.8 s here at 4415 x 2048 (float64,
+    # one thread), with signs taken from U instead. Values agree with 1.5's to 2e-13.
     xc = x.astype(np.float64) - x.astype(np.float64).mean(axis=0)
     n, d = xc.shape
     k = min(dim, n, d)
