@@ -87,8 +87,7 @@ def fit_frames(ds, cameras, scenes: int, seed: int):
     tasks, fams = _dataset_scenes(ds)
     size = int(ds.camera_resolution(cameras[0])[0])
     fr = annotated_frames(scenes, cameras=cameras, image_size=size, tasks=tasks, families=fams, seed=seed)
-    task_of = np.array([tasks[k % len(tasks)] for k in range(scenes)])[fr.episode]
-    return fr, [get_task(t).instruction for t in task_of]
+    return fr, [get_task(t).instruction for t in fr.task]
 
 
 def probe_table(reps_fit: dict, reps_eval: dict, fit, ev, heads: dict) -> tuple[list[str], list[list[str]]]:

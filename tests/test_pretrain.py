@@ -44,17 +44,42 @@ def test_object_labels_agree_with_where_the_expert_holds_the_gripper(task, obj, 
 
 
 def test_annotated_frames_are_deterministic_and_outside_every_dataset_seed():
-    a = annotated_frames(3, image_size=16, per_scene=3, bank_rollouts=1, workers=1)
-    b = annotated_frames(3, image_size=16, per_scene=3, bank_rollouts=1, workers=2)  # 3 jobs
+    a = annotated_frames(3, image_size=16, per_scene=3, per_view=1, bank_rollouts=1, workers=1)
+    b = annotated_frames(3, image_size=16, per_scene=3, per_view=1, bank_rollouts=1, workers=2)  # 3 jobs
     assert np.array_equal(a.images, b.images) and np.array_equal(a.labels, b.labels)
     assert a.images.shape[1:] == (3, 16, 16, 3) and a.labels.shape[1] == LABEL_DIM == a.mask.shape[1]
     assert sorted(set(a.episode)) == [0, 1, 2] and set(a.family) <= {0, 1, 2, 3}
     # one task per scene, round-robin: reach, pick_place, open_door
     assert [tuple(a.mask[a.episode == k][0].nonzero()[0]) for k in range(3)] == [(0, 1, 2), (3, 4, 5, 6, 7), (8, 9, 10)]
+    assert list(a.task[::3]) == ["reach", "pick_place", "open_door"]
+    # blocks of per_view scenes share one render model: same task, family and variant, new layouts
+    c = annotated_frames(4, image_size=16, per_scene=1, per_view=2, bank_rollouts=1, workers=1)
+    assert list(c.task) == ["reach", "reach", "pick_place", "pick_place"]
+    assert not np.array_equal(c.labels[0], c.labels[1])
     # generated datasets draw 32-bit physics seeds
     assert max(episode_seed(s, i) for s in range(3) for i in range(200)) < SEED_BASE
     with pytest.raises(RsclvizError, match="need n_scenes"):
         annotated_frames(0)
+
+
+@pytest.mark.parametrize("task", ["reach", "pick_place", "open_door"])
+def test_relayout_draws_what_a_view_built_for_that_layout_draws(task):
+    from rsclviz.sim.env import layout_rng
+    from rsclviz.sim.scene_view import SceneView
+    from rsclviz.sim.tasks import get_task
+
+    t = get_task(task)
+    a, b = (t.sample_layout(layout_rng(task, s)) for s in (1, 2))
+    joints = np.zeros((1, 9))
+    joints[0, :7] = b["q0"]
+    env = t.initial_env_state(b)[None]
+    moved = SceneView(task, a, 1, 5, image_size=32)
+    moved.relayout(b)
+    x = moved.render_trajectory(joints, env)
+    y = SceneView(task, b, 1, 5, image_size=32).render_trajectory(joints, env)
+    z = SceneView(task, a, 1, 5, image_size=32).render_trajectory(joints, env)
+    assert all(np.array_equal(x[c], y[c]) for c in x)        # bit-identical
+    assert any(not np.array_equal(z[c], y[c]) for c in z)    # and the layouts do look different
 
 
 def _generated(tmp_path):

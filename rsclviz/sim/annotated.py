@@ -81,6 +81,7 @@ class AnnotatedFrames:
     mask: np.ndarray        # float32 [M, LABEL_DIM]
     episode: np.ndarray     # int64 [M]: index of the scene (0..n_scenes-1), one layout each
     family: np.ndarray      # int64 [M]
+    task: np.ndarray        # str [M]: the scene's task (its instruction is the text a backbone reads)
     cameras: tuple[str, ...]
 
     def __len__(self) -> int:
@@ -121,45 +122,55 @@ class _Scene:
 
 def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, int, tuple[str, ...]]):
     """Frames of each scene: its own layout (objects at their initial pose unless a bank pose has
-    moved them), the arm from random bank poses of its task, half of them perturbed."""
+    moved them), the arm from random bank poses of its task, half of them perturbed. Consecutive
+    scenes of one task, family and variant share a render model (`SceneView.relayout`)."""
     from rsclviz.sim.env import layout_rng
     from rsclviz.sim.scene_view import SceneView
     from rsclviz.sim.tasks import get_task
 
     scenes, bank, per_scene, arm_noise, image_size, cameras = job
     out = []
-    for sc in scenes:
-        rng = np.random.default_rng([sc.seed, 0xA11])
-        task = get_task(sc.task)
-        layout = task.sample_layout(layout_rng(sc.task, sc.seed))
-        own = task.initial_env_state(layout)
-        poses = [bank[sc.task][i] for i in rng.integers(len(bank[sc.task]), size=per_scene)]
-        joints = np.stack([p.joints for p in poses]).astype(np.float64)
-        env_state = np.stack([p.env_state if p.moved else own for p in poses]).astype(np.float64)
-        perturb = rng.random(per_scene) < 0.5
-        joints[perturb, :arm.N_ARM] += rng.uniform(-1, 1, (int(perturb.sum()), arm.N_ARM)) * arm_noise
-        view = SceneView(sc.task, layout, sc.family, sc.variant, image_size=image_size, cameras=cameras)
-        try:
+    view, key = None, None
+    try:
+        for sc in scenes:
+            rng = np.random.default_rng([sc.seed, 0xA11])
+            task = get_task(sc.task)
+            layout = task.sample_layout(layout_rng(sc.task, sc.seed))
+            if key != (sc.task, sc.family, sc.variant):
+                if view is not None:
+                    view.close()
+                view = SceneView(sc.task, layout, sc.family, sc.variant, image_size=image_size, cameras=cameras)
+                key = (sc.task, sc.family, sc.variant)
+            view.relayout(layout)
+            own = task.initial_env_state(layout)
+            poses = [bank[sc.task][i] for i in rng.integers(len(bank[sc.task]), size=per_scene)]
+            joints = np.stack([p.joints for p in poses]).astype(np.float64)
+            env_state = np.stack([p.env_state if p.moved else own for p in poses]).astype(np.float64)
+            perturb = rng.random(per_scene) < 0.5
+            joints[perturb, :arm.N_ARM] += rng.uniform(-1, 1, (int(perturb.sum()), arm.N_ARM)) * arm_noise
             ims = view.render_trajectory(joints, env_state)
-        finally:
+            labels, mask = object_labels(sc.task, layout, env_state.astype(np.float32))
+            out.append((np.stack([ims[c] for c in cameras], 1), labels, mask))
+    finally:
+        if view is not None:
             view.close()
-        labels, mask = object_labels(sc.task, layout, env_state.astype(np.float32))
-        out.append((np.stack([ims[c] for c in cameras], 1), labels, mask))
     return out
 
 
 def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_size: int = 96,
                      tasks: Sequence[str] = TASKS, families: Sequence[int] = tuple(range(N_FAMILIES)),
-                     per_scene: int = 4, bank_rollouts: int = 24, arm_noise: float = 0.35, seed: int = 0,
-                     workers: int = 2) -> AnnotatedFrames:
+                     per_scene: int = 4, per_view: int = 4, bank_rollouts: int = 24, arm_noise: float = 0.35,
+                     seed: int = 0, workers: int = 2) -> AnnotatedFrames:
     """`per_scene` frames of each of `n_scenes` scenes (tasks and families round-robin, a layout
     and scene variant each). Diversity of object positions is what a position read-out needs
     (measured: 400 rollouts x every 6th frame left the reach target at the mean's error), and a
     rollout costs ~25 frames' rendering in physics, so the arm poses come from a bank of
     `bank_rollouts` simulated expert rollouts per task, reused across scenes: a scene's objects
     are at their own initial pose, or where the bank pose's arm has moved them (grasped cube,
-    opened door). Deterministic in the arguments (not in `workers`)."""
-    if n_scenes < 1 or per_scene < 1 or bank_rollouts < 1 or image_size < 8 or arm_noise < 0 or workers < 1:
+    opened door). Blocks of `per_view` consecutive scenes share task, family and scene variant, so
+    one compiled render model draws them all (compiling costs ~10 frames' rendering). Deterministic
+    in the arguments (not in `workers`)."""
+    if n_scenes < 1 or per_scene < 1 or per_view < 1 or bank_rollouts < 1 or image_size < 8 or arm_noise < 0 or workers < 1:
         raise RsclvizError(f"annotated frames: need n_scenes, per_scene, bank_rollouts, workers >= 1, "
                            f"image_size >= 8, arm_noise >= 0 (got {n_scenes}, {per_scene}, {bank_rollouts}, "
                            f"{workers}, {image_size}, {arm_noise})")
@@ -168,10 +179,11 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
         raise RsclvizError(f"annotated frames: tasks must be some of {', '.join(TASKS)} and families non-empty")
     bank = {t: pose_bank(t, bank_rollouts, seed) for t in tasks}
     seeds = np.random.SeedSequence([int(seed), 0x6A0D]).generate_state(n_scenes, np.uint32)
-    scenes = [_Scene(k, tasks[k % len(tasks)], int(families[(k // len(tasks)) % len(families)]),
-                     SEED_BASE + int(s), VARIANT_BASE + (int(seed) * 100_003 + k) % 0x0FFF_FFFF)
+    block = lambda k: k // per_view  # noqa: E731 - scenes of one render model
+    scenes = [_Scene(k, tasks[block(k) % len(tasks)], int(families[(block(k) // len(tasks)) % len(families)]),
+                     SEED_BASE + int(s), VARIANT_BASE + (int(seed) * 100_003 + block(k)) % 0x0FFF_FFFF)
               for k, s in enumerate(seeds)]
-    size = max(1, min(50, -(-n_scenes // (4 * workers))))   # >= 4 jobs per worker, <= 50 scenes each
+    size = per_view * max(1, min(50 // per_view, -(-n_scenes // (4 * workers * per_view))))  # whole blocks
     chunks = [scenes[i:i + size] for i in range(0, n_scenes, size)]
     jobs = [(c, {t: bank[t] for t in {sc.task for sc in c}}, per_scene, float(arm_noise), int(image_size),
              tuple(cameras)) for c in chunks]
@@ -191,4 +203,5 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
         mask=np.concatenate([np.broadcast_to(p[2], (per_scene, LABEL_DIM)) for p in parts]).astype(np.float32),
         episode=np.repeat(np.arange(n_scenes), per_scene),
         family=np.repeat([sc.family for sc in scenes], per_scene),
+        task=np.repeat([sc.task for sc in scenes], per_scene),
         cameras=tuple(cameras))

@@ -35,6 +35,12 @@ class SceneView:
         self.data = mujoco.MjData(self.model)
         self.renderer = Renderer(self.model, image_size, image_size, shadows=shadows)
 
+    def relayout(self, layout: dict[str, Any]) -> None:
+        """Draw another layout of the same task in this scene: the task's objects move, nothing
+        is recompiled (what a freshly built view of `layout` renders, to float rounding)."""
+        self.task.place(self.model, layout)
+        self.layout = layout
+
     def set_qpos(self, qpos: np.ndarray) -> None:
         """Pose the scene from a full qpos [nq]."""
         self.data.qpos[:] = qpos

@@ -59,6 +59,11 @@ class Task:
         """`<worldbody>` content for the task's objects (bodies after the arm)."""
         raise NotImplementedError
 
+    def place(self, model: mujoco.MjModel, layout: dict[str, Any]) -> None:
+        """Move the task's fixed bodies in a compiled model to where `objects_xml(layout)` puts
+        them (one render model then draws many layouts; rendering only, not for physics)."""
+        raise NotImplementedError
+
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, layout: dict[str, Any]) -> None:
         """Put arm and objects into the layout's initial state (qpos, ctrl); caller runs mj_forward."""
         q0 = np.asarray(layout["q0"], float)

@@ -85,6 +85,12 @@ class OpenDoor(Task):
       </body>
     </body>"""
 
+    def place(self, model, layout) -> None:
+        b = model.body("cabinet").id
+        model.body_pos[b] = [layout["cabinet_x"], layout["cabinet_y"], TABLE_Z]
+        half = layout["cabinet_yaw"] / 2
+        model.body_quat[b] = [np.cos(half), 0.0, 0.0, np.sin(half)]
+
     def _qadr(self, model: mujoco.MjModel) -> int:
         return int(model.joint("door_hinge").qposadr[0])
 

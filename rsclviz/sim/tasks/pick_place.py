@@ -52,6 +52,9 @@ class PickPlace(Task):
             condim="4" friction="1.5 0.05 0.002" rgba="{CUBE_RGBA}"/>
     </body>"""
 
+    def place(self, model, layout) -> None:
+        model.body_pos[model.body("target").id] = [*layout["target_xy"], TABLE_Z]
+
     def _qadr(self, model) -> int:
         return int(model.joint("cube_free").qposadr[0])
 

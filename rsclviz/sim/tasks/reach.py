@@ -38,6 +38,9 @@ class Reach(Task):
       <geom name="target_sphere" type="sphere" size="{TARGET_R}" class="marker" rgba="{TARGET_RGBA}"/>
     </body>"""
 
+    def place(self, model, layout) -> None:
+        model.body_pos[model.body("target").id] = layout["target"]
+
     def success(self, model, data, layout, monitor):
         tcp = data.site_xpos[model.site("tcp").id]
         dist = float(np.linalg.norm(tcp - np.asarray(layout["target"])))
