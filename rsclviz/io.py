@@ -3,8 +3,12 @@ so a crash or a bad input never leaves a half-written file behind."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
+import socket
+import stat
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,15 +26,120 @@ def umask_mode(directory: bool = False) -> int:
     return (0o777 if directory else 0o666) & ~mask
 
 
+def _kind(p: Path) -> str:
+    return "a symlink" if p.is_symlink() else "a directory" if p.is_dir() else "not a regular file"
+
+
+def _check_parent(p: Path) -> None:
+    """The nearest existing ancestor of `p` must be a writable directory (folders below it are
+    created by the writer)."""
+    from rsclviz.errors import RsclvizError
+
+    q = p.parent
+    while not q.exists() and not q.is_symlink() and q != q.parent:
+        q = q.parent
+    if q.exists() and not q.is_dir():
+        raise RsclvizError(f"{p}: cannot write there, {q} is not a directory")
+    if q.is_dir() and not os.access(q, os.W_OK | os.X_OK):
+        raise RsclvizError(f"{p}: cannot write there, {q} is not writable")
+
+
 def check_output_file(path: str | os.PathLike) -> None:
     """Refuse an output path that exists and is not a regular file (a directory, a symlink, a
-    device, a FIFO): outputs replace only regular files. Raises RsclvizError."""
+    device, a FIFO): outputs replace only regular files; a new path must lie in (or below) a
+    writable directory. Raises RsclvizError."""
     from rsclviz.errors import RsclvizError
 
     p = Path(path)
     if p.is_symlink() or (p.exists() and not p.is_file()):
-        kind = "a symlink" if p.is_symlink() else "a directory" if p.is_dir() else "not a regular file"
-        raise RsclvizError(f"{p}: the output exists and is {kind}; refusing to replace it")
+        raise RsclvizError(f"{p}: the output exists and is {_kind(p)}; refusing to replace it")
+    _check_parent(p)
+
+
+def check_output_dir(path: str | os.PathLike) -> None:
+    """Refuse an output directory that exists and is not a directory (a file, a symlink, a device)
+    or that cannot be created (under a file, in an unwritable place). Raises RsclvizError."""
+    from rsclviz.errors import RsclvizError
+
+    p = Path(path)
+    if p.is_symlink() or (p.exists() and not p.is_dir()):
+        raise RsclvizError(f"{p}: the output directory exists and is {'a symlink' if p.is_symlink() else 'not a directory'}")
+    if p.is_dir():
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise RsclvizError(f"{p}: the output directory is not writable")
+        return
+    _check_parent(p)
+
+
+def _safe_replace(src: Path, dst: Path) -> None:
+    """os.replace that refuses, at the moment of the rename, a target that is not a regular
+    file (it may have appeared after the first check)."""
+    from rsclviz.errors import RsclvizError
+
+    try:
+        st = os.lstat(dst)
+    except FileNotFoundError:
+        pass
+    else:
+        if not stat.S_ISREG(st.st_mode):
+            raise RsclvizError(f"{dst}: the output exists and is {_kind(dst)}; refusing to replace it")
+    os.replace(src, dst)
+
+
+# Temporary names carry the writer's process id (and a host tag): a writer killed with SIGKILL
+# cannot clean up, so the next writer of the same output removes the temporaries of dead ones.
+_HOST = hashlib.sha1(socket.gethostname().encode()).hexdigest()[:6]
+
+
+def temp_prefix(name: str) -> str:
+    """The prefix of this process's temporaries for the output `name`: `.NAME.PID-HOST.`"""
+    return f".{name}.{os.getpid()}-{_HOST}."
+
+
+def clean_stale_temps(directory: str | os.PathLike, name: str) -> list[Path]:
+    """Remove `.NAME.PID-HOST.*` temporaries in `directory` whose writer (this host, PID) is no
+    longer alive; returns what was removed. Temporaries of live processes (or another host)
+    and names of any other shape are left alone."""
+    import shutil
+
+    d = Path(directory)
+    removed: list[Path] = []
+    if not d.is_dir():
+        return removed
+    pat = re.compile(re.escape(f".{name}.") + r"(\d+)-" + re.escape(_HOST) + r"\.[^/]+$")
+    try:
+        entries = list(d.iterdir())
+    except OSError:
+        return removed
+    for e in entries:
+        m = pat.match(e.name)
+        if not m or not _dead(int(m.group(1))):
+            continue
+        if e.is_dir() and not e.is_symlink():
+            shutil.rmtree(e, ignore_errors=True)
+        else:
+            e.unlink(missing_ok=True)
+        removed.append(e)
+    return removed
+
+
+def _dead(pid: int) -> bool:
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError, ValueError):
+        return False
+    return False
+
+
+def make_temp_dir(parent: str | os.PathLike, name: str, suffix: str = ".tmp") -> Path:
+    """A new private temporary directory `PARENT/.NAME.PID-HOST.XXXX.tmp` (stale ones of dead
+    writers are removed first)."""
+    clean_stale_temps(parent, name)
+    return Path(tempfile.mkdtemp(prefix=temp_prefix(name), suffix=suffix, dir=parent))
 
 
 @contextmanager
@@ -43,15 +152,45 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     path = Path(path)
     check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
+    clean_stale_temps(path.parent, path.name)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.name), suffix=f".tmp{suffix}", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     os.chmod(tmp_path, umask_mode())
     try:
         yield tmp_path
-        os.replace(tmp_path, path)
+        _safe_replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def removed_on_failure(out_dir: str | os.PathLike, keep: tuple[type[BaseException], ...] = (KeyboardInterrupt,)) -> Iterator[Path]:
+    """Check `out_dir` as an output directory (`check_output_dir`), then run the body; if it
+    raises, every entry the body added to `out_dir` is removed again (and `out_dir` itself when
+    the body created it), so the corrected rerun starts clean. Exceptions in `keep` (an
+    interruption, whose partial work a rerun resumes) leave everything in place."""
+    import shutil
+
+    out = Path(out_dir)
+    check_output_dir(out)
+    existed = out.is_dir()
+    before = {e.name for e in out.iterdir()} if existed else set()
+    try:
+        yield out
+    except keep:
+        raise
+    except BaseException:
+        if not existed:
+            shutil.rmtree(out, ignore_errors=True)
+        elif out.is_dir() and not out.is_symlink():
+            for e in out.iterdir():
+                if e.name not in before:
+                    if e.is_dir() and not e.is_symlink():
+                        shutil.rmtree(e, ignore_errors=True)
+                    else:
+                        e.unlink(missing_ok=True)
         raise
 
 
@@ -67,12 +206,11 @@ def staged_outputs(out_dir: str | os.PathLike) -> Iterator[Path]:
     from rsclviz.errors import RsclvizError
 
     out = Path(out_dir)
-    if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise RsclvizError(f"{out}: the output directory exists and is not a directory")
+    check_output_dir(out)
     created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=".rsclviz-staging-", dir=out))
+        stage = make_temp_dir(out, "rsclviz-staging")
     except OSError as e:
         raise RsclvizError(f"{out}: cannot create the output directory ({e.strerror})") from None
     try:
@@ -89,7 +227,7 @@ def staged_outputs(out_dir: str | os.PathLike) -> Iterator[Path]:
             target = out / f.relative_to(stage)
             target.parent.mkdir(parents=True, exist_ok=True)
             os.chmod(f, umask_mode())
-            os.replace(f, target)
+            _safe_replace(f, target)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         if created:

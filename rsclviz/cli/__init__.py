@@ -24,21 +24,82 @@ from rsclviz.cli import train as _train  # noqa: F401,E402
 from rsclviz.cli import view as _view  # noqa: F401,E402
 
 
+def one_line(text: object) -> str:
+    """A message as one line: embedded newlines and runs of blanks become single spaces."""
+    return " ".join(str(text).split())
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; return the exit status (0 ok, 2 bad input or usage, 1 internal error)."""
+    """Run the CLI; return the exit status (0 ok, 2 bad input or usage, 1 internal error).
+
+    Everything it prints on stderr for a failure is one line: usage errors (click's boxed
+    message), bad input (`RsclvizError`, newlines folded) and internal errors. Python warnings
+    raised while a command runs are held back and printed as one `rsclviz: warning:` line each
+    when it succeeds (a failure prints only its error)."""
+    import warnings
+
     debug = os.environ.get("RSCLVIZ_DEBUG") == "1"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
+        rc = _run(argv, debug)
+    if rc == 0:
+        seen: set[str] = set()
+        for w in caught:
+            line = one_line(f"{w.category.__name__}: {w.message}")
+            if line not in seen:
+                seen.add(line)
+                print(f"rsclviz: warning: {line}", file=sys.stderr)
+    return rc
+
+
+def _click_exceptions():
+    """click's exception module(s): typer >= 0.2x vendors click as typer._click, older typer
+    uses click itself."""
+    mods = []
     try:
-        # standalone mode: typer/click handle --help and usage errors (exit 2) themselves and
-        # finish with SystemExit; our own bad-input errors come through as RsclvizError.
-        app(args=argv, prog_name="rsclviz")
-        return 0
+        from typer._click import exceptions as vendored
+        mods.append(vendored)
+    except ImportError:
+        pass
+    try:
+        from click import exceptions as plain
+        mods.append(plain)
+    except ImportError:
+        pass
+    pick = lambda name: tuple(getattr(m, name) for m in mods if hasattr(m, name))  # noqa: E731
+    return pick("NoArgsIsHelpError"), pick("UsageError"), pick("ClickException"), pick("Abort")
+
+
+def _run(argv, debug: bool) -> int:
+    no_args, usage, click_error, abort = _click_exceptions()
+    try:
+        # not standalone: usage errors come back as exceptions and are printed in one line here
+        rc = app(args=argv, prog_name="rsclviz", standalone_mode=False)
+        return rc if isinstance(rc, int) else 0
     except SystemExit as e:
         code = e.code
         return code if isinstance(code, int) else (0 if code is None else 1)
+    except no_args as e:
+        print(e.format_message())
+        return 2
+    except usage as e:
+        if debug:
+            raise
+        cmd = e.ctx.command_path if e.ctx is not None else "rsclviz"
+        print(f"rsclviz: error: {one_line(e.format_message())} (see '{cmd} --help')", file=sys.stderr)
+        return 2
+    except click_error as e:   # e.g. a bad file argument
+        if debug:
+            raise
+        print(f"rsclviz: error: {one_line(e.format_message())}", file=sys.stderr)
+        return 2
+    except abort:
+        print("rsclviz: aborted", file=sys.stderr)
+        return 1
     except RsclvizError as e:
         if debug:
             raise
-        print(f"rsclviz: error: {e}", file=sys.stderr)
+        print(f"rsclviz: error: {one_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("rsclviz: interrupted", file=sys.stderr)
@@ -46,6 +107,6 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # an internal bug: still one line unless debugging
         if debug:
             raise
-        print(f"rsclviz: internal error: {type(e).__name__}: {e} "
+        print(f"rsclviz: internal error: {type(e).__name__}: {one_line(e)} "
               "(set RSCLVIZ_DEBUG=1 for a traceback)", file=sys.stderr)
         return 1

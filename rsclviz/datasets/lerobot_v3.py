@@ -25,7 +25,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -57,7 +56,7 @@ from rsclviz.datasets.layout import (
     numeric_spec,
 )
 from rsclviz.datasets.modality import check_modality, default_modality
-from rsclviz.io import umask_mode
+from rsclviz.io import make_temp_dir, umask_mode
 from rsclviz.datasets.stats import ImageAccumulator, NumericAccumulator, to_json
 from rsclviz.errors import RsclvizError
 
@@ -92,7 +91,7 @@ def write_dataset(root: str | os.PathLike, episodes: Iterable[Episode], *, fps: 
     if root.is_file() or (root.is_dir() and any(root.iterdir()) and not overwrite):
         raise RsclvizError(f"{root}: already exists (pass overwrite=True to replace it)")
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
+    tmp = make_temp_dir(root.parent, root.name)  # stale ones of killed writers go first
     os.chmod(tmp, umask_mode(directory=True))  # mkdtemp makes it private (0700)
     try:
         writer = _Writer(tmp, root, fps=fps, feature_names=feature_names,
@@ -118,7 +117,7 @@ def _replace_dir(src: Path, dst: Path) -> None:
     if not dst.exists():
         os.replace(src, dst)
         return
-    old = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".old", dir=dst.parent))
+    old = make_temp_dir(dst.parent, dst.name, suffix=".old")
     os.replace(dst, old / dst.name)
     os.replace(src, dst)
     shutil.rmtree(old, ignore_errors=True)

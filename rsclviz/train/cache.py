@@ -18,7 +18,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import make_temp_dir
 
 FORMAT = 1
 TOKENS, ROWS, META = "tokens.npy", "rows.npy", "meta.json"
@@ -136,7 +136,7 @@ class FeatureCache:
         n_tok = backbone.num_tokens(len(cams))
         made = [q for q in (path.parent, *path.parent.parents) if not q.exists()]
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+        tmp = make_temp_dir(path.parent, path.name)
         try:
             tokens = np.lib.format.open_memmap(tmp / TOKENS, mode="w+", dtype=np.float32,
                                                shape=(n_frames, n_tok, backbone.d))

@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -217,12 +216,12 @@ def optimizer_from_tensors(opt: torch.optim.Optimizer, tensors: dict, meta: dict
 def save_checkpoint(run: Path, step: int, vla, opt, param_names: list[list[str]],
                     config_json: dict, trainer_state: dict, keep: int = 2) -> Path:
     """Write RUN/checkpoints/step-N atomically, then latest.json and RUN/model.safetensors + config.json."""
-    from rsclviz.io import atomic_path, write_json
+    from rsclviz.io import atomic_path, make_temp_dir, write_json
 
     ck_root = run / "checkpoints"
     ck_root.mkdir(parents=True, exist_ok=True)
     name = f"step-{step:08d}"
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=ck_root))
+    tmp = make_temp_dir(ck_root, name)
     try:
         _save_tensors(vla.state_dict(), tmp / MODEL)
         (tmp / CONFIG).write_text(json.dumps(config_json, indent=2) + "\n")
