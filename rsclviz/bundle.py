@@ -39,6 +39,8 @@ def _as_float32(name: str, x: Any, src: str) -> np.ndarray:
         raise RsclvizError(f"{src}key '{name}': expected a float array, got dtype {x.dtype}")
     if x.ndim != 2:
         raise RsclvizError(f"{src}key '{name}': expected 2-D [N, d], got shape {x.shape}")
+    if x.shape[1] == 0:
+        raise RsclvizError(f"{src}key '{name}': has 0 columns (shape {x.shape}); d must be >= 1")
     x = x.astype(np.float32, copy=False)
     bad = ~np.isfinite(x)
     if bad.any():

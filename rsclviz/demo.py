@@ -43,12 +43,20 @@ def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, st
     from rsclviz.sim.generate import generate
     from rsclviz.sim.plan import make_args
 
+    from rsclviz.io import check_output_dir
+    from rsclviz.validate import MAX_WORKERS, check_choice, check_int
+
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise RsclvizError(f"{out}: exists and is not a directory")
-    data = out / "data"
+    # every value first: a bad one never costs the generation
+    check_int("stride", stride, 1)
+    check_int("workers", workers, 1, MAX_WORKERS)
+    check_int("n_perm", n_perm, 1)
+    for m in projections:
+        check_choice("projections", m, ("tsne", "umap", "pca"))
     args = make_args(preset=preset, episodes=None, tasks=None, families=None,
                      image_size=image_size, seed=seed, replay_from=None)
+    check_output_dir(out)
+    data = out / "data"
     if not _dataset_matches(data, args.to_json()):
         if data.exists() and (data / "meta").exists():
             raise RsclvizError(f"{data}: holds a dataset made with other arguments; "

@@ -257,6 +257,12 @@ def _work(args: tuple[list[EvalEpisode], int]) -> list[dict[str, Any]]:
     return rollout_batch(_WORKER["policy"], eps, image_size=image_size, record=_WORKER.get("record", False))
 
 
+# episodes stepped together (their renders and policy inputs are held at once) and episodes
+# per call: bounds with a message rather than an exhausted machine
+MAX_BATCH = 256
+MAX_EPISODES = 100_000
+
+
 def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tuple[int, ...] = (0, 1, 2, 3),
              held_out: bool = False, seed: int = 0, workers: int = 2, image_size: int | None = None,
              execute: int = 16, progress: bool = True, record_rrd: str | os.PathLike | None = None,
@@ -269,7 +275,15 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
     batched), whatever the number of workers: batched float32 products differ from unbatched
     ones in the last bits, so outcomes are a function of (episodes, batch) only."""
     from rsclviz.progress import make_progress
+    from rsclviz.validate import MAX_WORKERS, check_int
 
+    check_int("workers", workers, 1, MAX_WORKERS)
+    check_int("batch", batch, 1, MAX_BATCH)
+    check_int("episodes", episodes, 1, MAX_EPISODES)
+    if record_rrd is not None:
+        from rsclviz.io import check_output_file
+
+        check_output_file(record_rrd)
     if run != "zero":
         from rsclviz.train.checkpoint import load_policy
 

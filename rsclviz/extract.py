@@ -353,6 +353,10 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
                        "dataset": os.fspath(dataset.root), "stride": stride})
 
 
+# frames per forward pass: 4096 keeps a batch of 224 x 224 x 3 views under ~2 GB of uint8
+MAX_BATCH = 4096
+
+
 def extract_checkpoint(path, dataset, layer: str | None = None, layout: str | None = None,
                        pool: str = "mean", stride: int = 16, episodes=None,
                        batch_size: int | None = None, progress: bool = False) -> Bundle:
@@ -362,7 +366,11 @@ def extract_checkpoint(path, dataset, layer: str | None = None, layout: str | No
     policies: `rsclviz.lerobot_policy.lerobot_bundle` (layer a module name, default per policy
     type; `layout` only applies there)."""
     from rsclviz.checkpoints import checkpoint_kind
+    from rsclviz.validate import check_int
 
+    if batch_size is not None:
+        check_int("batch_size", batch_size, 1, MAX_BATCH)
+    check_int("stride", stride, 1)
     kind = checkpoint_kind(path)
     if kind == "lerobot":
         from rsclviz.lerobot_policy import lerobot_bundle

@@ -64,6 +64,37 @@ class PipelineConfig:
             raise RsclvizError("--seeds: give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise RsclvizError(f"--seeds: duplicate seeds in {list(self.seeds)}")
+        from rsclviz.model.config import SIZES
+        from rsclviz.validate import MAX_SEED, check_choice, check_int
+
+        check_choice("size", self.size, SIZES)
+        for s in self.seeds:
+            check_int("seeds", s, 0, MAX_SEED)
+        for name in ("steps", "pretrain_steps", "stride", "episodes"):
+            if getattr(self, name) is not None:
+                check_int(name, getattr(self, name), 1)
+        check_int("n_perm", self.n_perm, 1)
+        check_int("eval_episodes", self.eval_episodes, 0)
+        for m in self.projections:
+            check_choice("projections", m, ("tsne", "umap", "pca"))
+
+    def check(self) -> None:
+        """Every value of every stage, before the first stage runs (generator arguments, backbone
+        and training configs): a bad value never costs the stages before the one it reaches."""
+        from rsclviz.model.backbone import BackboneConfig
+        from rsclviz.model.config import TrainConfig
+
+        self.generate_args()
+        BackboneConfig.for_size(self.size, **({"steps": self.pretrain_steps} if self.pretrain_steps else {}))
+        for seed in self.seeds:
+            TrainConfig.for_size(self.size, seed=seed, **({"steps": self.steps} if self.steps else {}))
+
+    def generate_args(self):
+        from rsclviz.sim.plan import make_args
+
+        return make_args(preset=None if self.episodes else self.preset, episodes=self.episodes,
+                         tasks=self.tasks, families=None, image_size=self.image_size,
+                         seed=self.generator_seed, replay_from=None)
 
     @property
     def extract_stride(self) -> int:
@@ -127,22 +158,23 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
     from rsclviz.model.config import TrainConfig
     from rsclviz.report import Protocol, build_report, write_report
     from rsclviz.sim.generate import generate
-    from rsclviz.sim.plan import make_args
     from rsclviz.train.trainer import train
     from rsclviz.viz.figures import report_figures
 
+    from rsclviz.io import check_output_dir
+    from rsclviz.validate import MAX_WORKERS, check_int
+
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise RsclvizError(f"{out}: exists and is not a directory")
+    cfg.check()
+    check_int("workers", workers, 1, MAX_WORKERS)
+    check_output_dir(out)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(out, log)
     write_json(out / "pipeline.json", {"config": asdict(cfg)})
 
     # 1. data
     data = out / "data"
-    gen_args = make_args(preset=None if cfg.episodes else cfg.preset, episodes=cfg.episodes,
-                         tasks=cfg.tasks, families=None, image_size=cfg.image_size,
-                         seed=cfg.generator_seed, replay_from=None)
+    gen_args = cfg.generate_args()
     gen_inputs = gen_args.to_json()
 
     def stage_data():

@@ -46,10 +46,12 @@ class Protocol:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        # numpy's generators take only seeds >= 0; checked here so the error names the seed,
-        # not the first bundle it would have been used on
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise RsclvizError(f"seed must be a non-negative integer, got {self.seed!r}")
+        from rsclviz.validate import MAX_SEED, check_choice, check_int
+
+        for name, lo in (("k_cknna", 2), ("k_knn", 1), ("n_phases", 1), ("n_boot", 1), ("n_perm", 1)):
+            check_int(name, getattr(self, name), lo, 1_000_000)
+        check_int("seed", self.seed, 0, MAX_SEED)
+        check_choice("knn_metric", self.knn_metric, ("euclidean", "cosine"))
 
 
 def _null_mode(episode: np.ndarray) -> str:

@@ -29,6 +29,19 @@ def one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
+def flag_names(msg: str, argv: list[str] | None) -> str:
+    """Library messages name parameters (`batch_size must be >= 1`); when the user gave that
+    value as a flag (`--batch-size 0`), the message names the flag instead."""
+    import re
+
+    given = {a.split("=", 1)[0] for a in (sys.argv[1:] if argv is None else argv) if a.startswith("--")}
+    m = re.match(r"((?:[a-z ]*config: )?)([a-z][a-z0-9_]*) (must|is not)", msg)
+    if m and "--" + m.group(2).replace("_", "-") in given:
+        flag = "--" + m.group(2).replace("_", "-")
+        return flag + msg[m.end(2):]   # "config: seed must ..." -> "--seed must ..."
+    return msg
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; return the exit status (0 ok, 2 bad input or usage, 1 internal error).
 
@@ -99,7 +112,7 @@ def _run(argv, debug: bool) -> int:
     except RsclvizError as e:
         if debug:
             raise
-        print(f"rsclviz: error: {one_line(e)}", file=sys.stderr)
+        print(f"rsclviz: error: {flag_names(one_line(e), argv)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("rsclviz: interrupted", file=sys.stderr)

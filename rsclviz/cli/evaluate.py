@@ -46,6 +46,11 @@ def evaluate(
             raise RsclvizError(f"--families: ids must be in 0..{len(FAMILIES) - 1}")
     if record_rrd and out is None:
         raise RsclvizError("--record-rrd needs --out (the recording is written to OUT/rollouts.rrd)")
+    if out is not None:
+        from rsclviz.io import check_output_dir, check_output_file
+
+        check_output_dir(out)   # before the rollouts, not after
+        check_output_file(Path(out) / "eval.json")
     res = run_eval(checkpoint, task, episodes=episodes, families=fams, held_out=held_out_scenes,
                    seed=seed, workers=workers, execute=execute,
                    record_rrd=None if not record_rrd else Path(out) / "rollouts.rrd", states_from=states_from, batch=batch)

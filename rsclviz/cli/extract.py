@@ -54,8 +54,11 @@ def extract(
         from rsclviz.lerobot_policy import require_lerobot
 
         require_lerobot(checkpoint)
-    if batch_size is not None and batch_size < 1:
-        raise RsclvizError(f"--batch-size must be >= 1, got {batch_size}")
+    if batch_size is not None:
+        from rsclviz.extract import MAX_BATCH
+        from rsclviz.validate import check_int
+
+        check_int("batch_size", batch_size, 1, MAX_BATCH)
     ds = open_dataset(data)
     eps = parse_episodes(episodes)
     if eps is not None:

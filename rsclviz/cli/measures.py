@@ -107,12 +107,10 @@ def analyze(
     from rsclviz.progress import make_progress
     from rsclviz.report import Protocol, build_report, check_measurable, render_markdown, write_report
 
-    if knn_metric not in ("euclidean", "cosine"):
-        raise RsclvizError(f"--knn-metric must be 'euclidean' or 'cosine', got {knn_metric!r}")
-    for name, v, lo in (("--k-cknna", k_cknna, 2), ("--k-knn", k_knn, 1), ("--phases", phases, 1),
-                        ("--n-boot", n_boot, 1), ("--n-perm", n_perm, 1)):
-        if v < lo:
-            raise RsclvizError(f"{name} must be >= {lo}, got {v}")
+    if phases < 1:   # the library's n_phases
+        raise RsclvizError(f"--phases must be >= 1, got {phases}")
+    protocol = Protocol(k_cknna=k_cknna, k_knn=k_knn, n_phases=phases, knn_metric=knn_metric,
+                        n_boot=n_boot, n_perm=n_perm, seed=seed)   # validates every value
     methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
     bad = [m for m in methods if m not in ("tsne", "umap", "pca")]
     if bad:
@@ -121,10 +119,11 @@ def analyze(
         from rsclviz.viz.figures import require_figure_dependencies
 
         require_figure_dependencies(methods)  # a missing library fails before any work
-    if out.exists() and not out.is_dir():
-        raise RsclvizError(f"--out {out}: exists and is not a directory")
-    protocol = Protocol(k_cknna=k_cknna, k_knn=k_knn, n_phases=phases, knn_metric=knn_metric,
-                        n_boot=n_boot, n_perm=n_perm, seed=seed)
+    from rsclviz.io import check_output_dir, check_output_file
+
+    check_output_dir(out)     # before any work: a bad --out never costs the computation
+    for name in ("report.json", "report.md"):
+        check_output_file(out / name)
     from rsclviz.extract import analysis_inputs
 
     refs = None if references is None else tuple(

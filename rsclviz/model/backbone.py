@@ -73,10 +73,28 @@ class BackboneConfig:
         base.update(kw)
         cfg = cls(**base)
         cfg.channels = tuple(cfg.channels)
-        return cfg
+        return cfg.validate()
 
     def tokens_per_view(self) -> int:
         return self.grid * self.grid
+
+    # batch_size 1024: the step holds ~1.6 MB per frame (two augmented views and the CNN's
+    # activations), ~1.6 GB at the limit; 100000 tried to allocate 160 GB
+    MAX_BATCH = 1024
+
+    def validate(self) -> "BackboneConfig":
+        """Type and range of the pre-training values (before any work)."""
+        from rsclviz.validate import MAX_SEED, check_choice, check_int, check_number
+
+        w = "backbone config"
+        check_int("steps", self.steps, 1, 10_000_000, w)
+        check_int("batch_size", self.batch_size, 2, self.MAX_BATCH, w)   # SimCLR needs negatives
+        check_int("seed", self.seed, 0, MAX_SEED, w)
+        check_choice("objective", self.objective, ("simclr", "grounding"), w)
+        check_int("scenes", self.scenes, 1, 1_000_000, w)
+        check_number("lr", self.lr, 0, open_lo=True, where=w)
+        check_number("temperature", self.temperature, 0, open_lo=True, where=w)
+        return self
 
 
 @dataclass

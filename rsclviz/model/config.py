@@ -129,34 +129,50 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def validate(self) -> "TrainConfig":
-        def bad(msg: str) -> None:
-            raise RsclvizError(f"config: {msg}")
-        if self.size not in SIZES:
-            bad(f"size must be one of {SIZES}, got {self.size!r}")
-        if self.rscl_reduction not in ("mean", "sum"):
-            bad(f"rscl_reduction must be 'mean' or 'sum', got {self.rscl_reduction!r}")
-        if self.soft_target not in SOFT_TARGETS:
-            bad(f"soft_target must be one of {SOFT_TARGETS}, got {self.soft_target!r}")
-        if self.augmentation not in AUGMENTATIONS:
-            bad(f"augmentation must be one of {AUGMENTATIONS}, got {self.augmentation!r}")
-        if self.lambda_schedule not in LAMBDA_SCHEDULES:
-            bad(f"lambda_schedule must be one of {LAMBDA_SCHEDULES}, got {self.lambda_schedule!r}")
-        for name in ("steps", "batch_size", "d_model", "dit_layers", "horizon", "projection_dim",
-                     "projector_hidden", "log_every", "ckpt_every", "num_inference_steps",
-                     "num_timestep_buckets", "keep_checkpoints", "threads", "dit_heads",
-                     "adapter_heads"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                bad(f"{name} must be a positive integer, got {v!r}")
-        if not 1 <= self.adapter_layers <= 8:
-            bad(f"adapter_layers must be in 1..8, got {self.adapter_layers}")
+        """Type and range of every field (before any work; bounds keep a run inside an ordinary
+        machine: see LIMITS)."""
+        from rsclviz.validate import MAX_SEED, MAX_THREADS, check_bool, check_choice, check_int, check_number
+
+        w = "config"
+        check_choice("size", self.size, SIZES, w)
+        check_choice("rscl_reduction", self.rscl_reduction, ("mean", "sum"), w)
+        check_choice("soft_target", self.soft_target, SOFT_TARGETS, w)
+        check_choice("augmentation", self.augmentation, AUGMENTATIONS, w)
+        check_choice("lambda_schedule", self.lambda_schedule, LAMBDA_SCHEDULES, w)
+        for name in ("rscl", "mask_padded_actions"):
+            check_bool(name, getattr(self, name), w)
+        for name, hi in LIMITS.items():
+            check_int(name, getattr(self, name), 1, hi, w)
+        check_int("n_future_tokens", self.n_future_tokens, 0, LIMITS["horizon"], w)
+        check_int("seed", self.seed, 0, MAX_SEED, w)
+        check_int("threads", self.threads, 1, MAX_THREADS, w)
         if self.d_model % self.dit_heads:
             bad(f"d_model {self.d_model} is not divisible by dit_heads {self.dit_heads}")
-        for name in ("tau", "beta", "lr", "dtw_gamma"):
-            if not getattr(self, name) > 0:
-                bad(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if not 0 < self.cutoff_ratio < 1:
-            bad(f"cutoff_ratio must be in (0, 1), got {self.cutoff_ratio}")
-        if not 0 <= self.warmup_ratio < 1:
-            bad(f"warmup_ratio must be in [0, 1), got {self.warmup_ratio}")
+        for name in ("tau", "beta", "lr", "dtw_gamma", "noise_beta_alpha", "noise_beta_beta"):
+            check_number(name, getattr(self, name), 0, open_lo=True, where=w)
+        check_number("noise_s", self.noise_s, 0, 1, open_lo=True, where=w)
+        check_number("lambda_init", self.lambda_init, 0, where=w)
+        check_number("weight_decay", self.weight_decay, 0, where=w)
+        for name in ("adam_beta1", "adam_beta2"):
+            check_number(name, getattr(self, name), 0, 1, open_hi=True, where=w)
+        check_number("cutoff_ratio", self.cutoff_ratio, 0, 1, open_lo=True, open_hi=True, where=w)
+        check_number("warmup_ratio", self.warmup_ratio, 0, 1, open_hi=True, where=w)
+        if not isinstance(self.extra, dict):
+            bad(f"extra must be a table, got {self.extra!r}")
         return self
+
+
+def bad(msg: str) -> None:
+    raise RsclvizError(f"config: {msg}")
+
+
+# Upper bounds of the integer fields (>= 1 each); a value above one is refused before any work.
+# horizon 128 (default 16) and batch_size 4096 (default 64): the step's activations grow with
+# batch_size x (horizon + n_future_tokens); TOML horizon = 100000 ran 11 min at 3.4 GB unbounded.
+LIMITS = {
+    "steps": 10_000_000, "batch_size": 4096, "horizon": 128, "d_model": 4096, "dit_layers": 64,
+    "dit_heads": 64, "adapter_layers": 8, "adapter_heads": 64, "adapter_mlp_ratio": 16,
+    "mlp_ratio": 16, "projection_dim": 4096, "projector_hidden": 65536, "state_hidden": 65536,
+    "num_timestep_buckets": 1_000_000, "num_inference_steps": 1000, "log_every": 10_000_000,
+    "ckpt_every": 10_000_000, "keep_checkpoints": 1000,
+}

@@ -51,29 +51,40 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     dataset's resolution; the dataset's own frames are not used.
     `threads`: torch threads (1: steadier than 2 on a shared 2-core machine)."""
     from rsclviz.datasets.reader import open_dataset
+    from rsclviz.io import check_output_dir, removed_on_failure
+    from rsclviz.model.backbone import META
+    from rsclviz.validate import MAX_THREADS, MAX_WORKERS, check_int
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
-    ds = open_dataset(data)
-    if not ds.cameras:
-        raise RsclvizError(f"{ds.root}: no camera features to pre-train a backbone on")
-    kw: dict[str, Any] = {"cameras": ds.cameras, "seed": seed, "objective": objective}
+    kw: dict[str, Any] = {"seed": seed, "objective": objective}
     if steps is not None:
         kw["steps"] = steps
     if batch_size is not None:
         kw["batch_size"] = batch_size
     if scenes is not None:
         kw["scenes"] = scenes
-    cfg = BackboneConfig.for_size(size, **kw)
+    cfg = BackboneConfig.for_size(size, **kw)      # validated before any work
+    check_int("threads", threads, 1, MAX_THREADS)
+    check_int("workers", workers, 1, MAX_WORKERS)
+    check_int("frame_stride", frame_stride, 1)
+    check_output_dir(out)
+    if (Path(out) / META).exists():
+        raise RsclvizError(f"{out}: a backbone already exists there")
+    ds = open_dataset(data)
+    if not ds.cameras:
+        raise RsclvizError(f"{ds.root}: no camera features to pre-train a backbone on")
+    cfg.cameras = list(ds.cameras)
     torch.manual_seed(seed)
     torch.set_flush_denormal(True)   # see rsclviz.train.trainer.train; reset below
     n_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        if objective == "simclr":
-            stride = _fit_stride(ds, cfg.cameras, frame_stride, max_frame_bytes)
-            return _pretrain_simclr(ds, cfg, out, seed, stride, progress)
-        return _pretrain_grounding(ds, cfg, out, seed, progress, workers)
+        stride = _fit_stride(ds, cfg.cameras, frame_stride, max_frame_bytes) if objective == "simclr" else 1
+        with removed_on_failure(out):   # a failure leaves no backbone-looking directory behind
+            if objective == "simclr":
+                return _pretrain_simclr(ds, cfg, out, seed, stride, progress)
+            return _pretrain_grounding(ds, cfg, out, seed, progress, workers)
     finally:
         torch.set_flush_denormal(False)
         torch.set_num_threads(n_threads)

@@ -104,8 +104,22 @@ def train(data: str | os.PathLike, backbone: str | os.PathLike, out: str | os.Pa
     torch.set_flush_denormal(True)
     threads = torch.get_num_threads()
     try:
-        return _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_cache,
-                      dist, resume_steps)
+        if not isinstance(cfg, TrainConfig):
+            raise RsclvizError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
+        cfg.validate()
+        from rsclviz.io import check_output_dir, removed_on_failure
+
+        if cache_dir is not None:
+            check_output_dir(cache_dir)
+        if resume and Path(out).is_dir() and ckpt.latest_checkpoint(Path(out)) is not None:
+            # an interrupted run: what it wrote is resumed, never removed
+            return _train(data, backbone, out, cfg, resume, cache_dir, progress, callback,
+                          use_cache, dist, resume_steps)
+        # a fresh run that fails (bad input found late, an error mid-run) removes what it
+        # wrote, so the corrected rerun needs no --resume; an interruption keeps it to resume
+        with removed_on_failure(out) if dist.is_main else _nothing():
+            return _train(data, backbone, out, cfg, resume, cache_dir, progress, callback,
+                          use_cache, dist, resume_steps)
     finally:
         torch.set_flush_denormal(False)
         torch.set_num_threads(threads)
@@ -137,6 +151,12 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
     bb = load_backbone(backbone)
     if not bb.cameras:
         bb.set_cameras(ds.cameras)
+    if bb.d % cfg.adapter_heads:
+        raise RsclvizError(f"config: the backbone width {bb.d} is not divisible by adapter_heads "
+                           f"{cfg.adapter_heads}")
+    n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
+    if n_frames < cfg.batch_size:
+        raise RsclvizError(f"{ds.root}: {n_frames} frames, fewer than the batch_size {cfg.batch_size}")
     if use_cache:
         root = Path(cache_dir) if cache_dir is not None else Path(backbone) / "cache"
         if dist.is_main:
@@ -285,6 +305,14 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
         write_json(out / "summary.json", summary)
     summary["vla"] = vla
     return summary
+
+
+class _nothing:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *a):
+        return False
 
 
 def plot_losses(log: list[dict], path: Path, title: str = "") -> None:

@@ -252,6 +252,8 @@ def _tsne(x: np.ndarray, dim: int, seed: int, params: dict[str, Any]) -> np.ndar
     n = x.shape[0]
     perplexity = min(float(params["perplexity"]), max((n - 1) / 3.0, 1.0))
     tsne = TSNE(n_components=dim, perplexity=perplexity, metric=params["metric"],
-                n_iter=int(params["n_iter"]), initialization="pca", random_state=seed,
+                n_iter=int(params["n_iter"]),
+                # PCA cannot give `dim` columns from fewer input dimensions (1-D embeddings)
+                initialization="pca" if x.shape[1] >= dim else "spectral", random_state=seed,
                 negative_gradient_method="auto" if dim <= 2 else "bh", n_jobs=1, verbose=False)
     return np.asarray(tsne.fit(x))
