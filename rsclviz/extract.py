@@ -401,7 +401,9 @@ def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None 
 
     from rsclviz.checkpoints import checkpoint_kind
     from rsclviz.datasets.reader import open_dataset
+    from rsclviz.validate import check_int
 
+    check_int("stride", stride, 1)   # also when only bundles come (then it is unused)
     kinds = {}
     for p in inputs:
         if not Path(p).exists():

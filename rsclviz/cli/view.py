@@ -58,6 +58,10 @@ def view(
                                + ": " + rest) from None
     if save is not None and save.suffix != ".rrd":
         raise RsclvizError(f"{save}: the recording file must end in .rrd")
+    if save is not None:
+        from rsclviz.io import check_output_file
+
+        check_output_file(save)   # before the projections, not after
     from rsclviz.viz.projection import METHODS
 
     if projection not in METHODS:

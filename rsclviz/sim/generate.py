@@ -55,8 +55,14 @@ def generate(out: str | os.PathLike, args: GenerateArgs, *, workers: int = 2, pr
     """Make (or finish) the dataset `out` described by `args`."""
     out = Path(out)
     t0 = time.perf_counter()
+    from rsclviz.io import check_output_dir
+    from rsclviz.validate import MAX_WORKERS
+
     if workers < 1:
         raise RsclvizError(f"--workers must be >= 1, got {workers}")
+    if workers > MAX_WORKERS:
+        raise RsclvizError(f"--workers must be <= {MAX_WORKERS} (the limit), got {workers}")
+    check_output_dir(out)
     if out.is_file() or (out.is_dir() and any(out.iterdir()) and not overwrite):
         raise RsclvizError(f"{out}: already exists (pass --overwrite to replace it)")
     specs: Sequence[EpisodeSpec | ReplaySpec]
