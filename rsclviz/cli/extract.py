@@ -47,6 +47,11 @@ def extract(
     from rsclviz.io import check_output_file
 
     check_output_file(out)
+    if batch_size is not None:
+        from rsclviz.extract import MAX_BATCH
+        from rsclviz.validate import check_int
+
+        check_int("batch_size", batch_size, 1, MAX_BATCH)
     kind = checkpoint_kind(checkpoint)
     if kind is None:
         raise RsclvizError(f"{checkpoint}: not a checkpoint directory (a bundle file needs no extraction)")
@@ -54,11 +59,6 @@ def extract(
         from rsclviz.lerobot_policy import require_lerobot
 
         require_lerobot(checkpoint)
-    if batch_size is not None:
-        from rsclviz.extract import MAX_BATCH
-        from rsclviz.validate import check_int
-
-        check_int("batch_size", batch_size, 1, MAX_BATCH)
     ds = open_dataset(data)
     eps = parse_episodes(episodes)
     if eps is not None:
