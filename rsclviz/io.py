@@ -71,6 +71,15 @@ def check_output_dir(path: str | os.PathLike) -> None:
     _check_parent(p)
 
 
+def _first_missing(p: Path) -> Path:
+    """The highest folder of `p`'s path that does not exist yet (`p` itself when its parent
+    exists): what creating `p` with parents=True adds."""
+    top = p
+    while not top.parent.exists() and top.parent != top.parent.parent:
+        top = top.parent
+    return top
+
+
 def _safe_replace(src: Path, dst: Path) -> None:
     """os.replace that refuses, at the moment of the rename, a target that is not a regular
     file (it may have appeared after the first check)."""
@@ -177,13 +186,14 @@ def removed_on_failure(out_dir: str | os.PathLike, keep: tuple[type[BaseExceptio
     check_output_dir(out)
     existed = out.is_dir()
     before = {e.name for e in out.iterdir()} if existed else set()
+    top = _first_missing(out)
     try:
         yield out
     except keep:
         raise
     except BaseException:
         if not existed:
-            shutil.rmtree(out, ignore_errors=True)
+            shutil.rmtree(top, ignore_errors=True)   # with the folders made above `out`
         elif out.is_dir() and not out.is_symlink():
             for e in out.iterdir():
                 if e.name not in before:
@@ -208,6 +218,7 @@ def staged_outputs(out_dir: str | os.PathLike) -> Iterator[Path]:
     out = Path(out_dir)
     check_output_dir(out)
     created = not out.exists()
+    top = _first_missing(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
         stage = make_temp_dir(out, "rsclviz-staging")
@@ -231,7 +242,7 @@ def staged_outputs(out_dir: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         if created:
-            shutil.rmtree(out, ignore_errors=True)
+            shutil.rmtree(top, ignore_errors=True)
         raise
     shutil.rmtree(stage, ignore_errors=True)
 

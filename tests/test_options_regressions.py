@@ -156,7 +156,7 @@ def test_train_checks_the_batch_against_the_dataset_and_the_heads_against_the_ba
 def test_a_train_failing_mid_run_is_removed_and_the_rerun_needs_no_resume(fx):
     from rsclviz.train.trainer import train
 
-    out = fx["root"] / "run-mid"
+    out = fx["root"] / "mid" / "deeper" / "run"
     cfg = TrainConfig.for_size("tiny", steps=3, batch_size=8, ckpt_every=1)
 
     def fail_at_2(step, rec):
@@ -165,7 +165,8 @@ def test_a_train_failing_mid_run_is_removed_and_the_rerun_needs_no_resume(fx):
 
     with pytest.raises(RuntimeError):
         train(fx["data"], fx["bb"], out, cfg, progress=False, callback=fail_at_2)
-    assert not out.exists()   # checkpoint step 1, metrics and backbone copy removed
+    # checkpoint step 1, metrics, backbone copy and the folders made for --out: all removed
+    assert not (fx["root"] / "mid").exists()
     s = train(fx["data"], fx["bb"], out, cfg, progress=False)   # no "a run already exists"
     assert s["steps"] == 3 and (out / "model.safetensors").is_file()
 
