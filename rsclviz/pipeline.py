@@ -85,9 +85,11 @@ class PipelineConfig:
         from rsclviz.model.config import TrainConfig
 
         self.generate_args()
-        BackboneConfig.for_size(self.size, **({"steps": self.pretrain_steps} if self.pretrain_steps else {}))
+        BackboneConfig.for_size(self.size, objective=self.backbone_objective,
+                                **({"steps": self.pretrain_steps} if self.pretrain_steps else {}))
         for seed in self.seeds:
-            TrainConfig.for_size(self.size, seed=seed, **({"steps": self.steps} if self.steps else {}))
+            TrainConfig.for_size(self.size, **{**dict(self.train_settings), "seed": seed,
+                                               **({"steps": self.steps} if self.steps else {})})
 
     def generate_args(self):
         from rsclviz.sim.plan import make_args

@@ -97,7 +97,7 @@ def test_pretrain_with_no_steps_fails_first_and_leaves_nothing(fx, capsys, steps
 
 
 def test_a_pretrain_failing_late_removes_its_output(fx, monkeypatch):
-    import rsclviz.model.backbone as backbone
+    import rsclviz.train.pretrain as pretrain
 
     out = fx["root"] / "bb-late"
 
@@ -106,9 +106,9 @@ def test_a_pretrain_failing_late_removes_its_output(fx, monkeypatch):
         (Path(out) / "backbone.json").write_text("{}")   # a complete-looking start
         raise OSError("disk full")
 
-    monkeypatch.setattr(backbone, "_pretrain", boom)
+    monkeypatch.setattr(pretrain, "_pretrain_simclr", boom)
     with pytest.raises(OSError):
-        backbone.pretrain_backbone(fx["data"], out, size="tiny", steps=1, progress=False)
+        pretrain.pretrain_backbone(fx["data"], out, size="tiny", steps=1, progress=False)
     assert not out.exists()
 
 
