@@ -70,9 +70,10 @@ class PipelineConfig:
         check_choice("size", self.size, SIZES)
         for s in self.seeds:
             check_int("seeds", s, 0, MAX_SEED)
-        for name in ("steps", "pretrain_steps", "stride", "episodes"):
+        for name, hi in (("steps", 10_000_000), ("pretrain_steps", 10_000_000), ("stride", None),
+                         ("episodes", None)):
             if getattr(self, name) is not None:
-                check_int(name, getattr(self, name), 1)
+                check_int(name, getattr(self, name), 1, hi)
         check_int("n_perm", self.n_perm, 1)
         check_int("eval_episodes", self.eval_episodes, 0)
         for m in self.projections:

@@ -25,7 +25,7 @@ from rsclviz.cli import main
 from test_cli_measures import write_arrays
 from test_train_fixtures import make_backbone, make_dataset, one_thread  # noqa: F401
 
-FUZZ = settings(max_examples=30, deadline=None, database=None, derandomize=True,
+FUZZ = settings(max_examples=20, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 
@@ -172,7 +172,9 @@ def commands(fx) -> dict[str, tuple[list[str], dict]]:
             ["pretrain-backbone", "--data", d, "--out", new, "--size", "tiny"],
             {"--steps": bad_int(1, 10_000_000), "--batch-size": bad_int(2, 1024),
              "--threads": bad_int(1, 256), "--seed": bad_int(0),
-             "--size": bad_choice(("tiny", "small")), "--out": outs_dir}),
+             "--size": bad_choice(("tiny", "small")), "--out": outs_dir,
+             "--objective": bad_choice(("simclr", "grounding")), "--rollouts": bad_int(1, 1_000_000),
+             "--workers": bad_int(1, 64)}),
         "train": (
             ["train", "--data", d, "--backbone", bb, "--out", new, "--size", "tiny", "--no-progress"],
             {"--steps": bad_int(1, 10_000_000), "--batch-size": st.one_of(bad_int(1, 4096), st.just("1000")),

@@ -52,8 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     import warnings
 
     debug = os.environ.get("RSCLVIZ_DEBUG") == "1"
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("default")
+    with warnings.catch_warnings(record=True) as caught:   # the filters in force stay as they are
         rc = _run(argv, debug)
     if rc == 0:
         seen: set[str] = set()
