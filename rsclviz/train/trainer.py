@@ -24,6 +24,7 @@ summary.json, config.json + model.safetensors, and a copy of the backbone.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -117,7 +118,7 @@ def train(data: str | os.PathLike, backbone: str | os.PathLike, out: str | os.Pa
                           use_cache, dist, resume_steps)
         # a fresh run that fails (bad input found late, an error mid-run) removes what it
         # wrote, so the corrected rerun needs no --resume; an interruption keeps it to resume
-        with removed_on_failure(out) if dist.is_main else _nothing():
+        with removed_on_failure(out) if dist.is_main else contextlib.nullcontext():
             return _train(data, backbone, out, cfg, resume, cache_dir, progress, callback,
                           use_cache, dist, resume_steps)
     finally:
@@ -305,14 +306,6 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
         write_json(out / "summary.json", summary)
     summary["vla"] = vla
     return summary
-
-
-class _nothing:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *a):
-        return False
 
 
 def plot_losses(log: list[dict], path: Path, title: str = "") -> None:
