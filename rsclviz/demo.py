@@ -44,13 +44,14 @@ def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, st
     from rsclviz.sim.plan import make_args
 
     from rsclviz.io import check_output_dir
-    from rsclviz.validate import MAX_WORKERS, check_choice, check_int
+    from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_choice, check_int
 
     out = Path(out)
     # every value first: a bad one never costs the generation
     check_int("stride", stride, 1)
     check_int("workers", workers, 1, MAX_WORKERS)
     check_int("n_perm", n_perm, 1)
+    check_int("seed", seed, 0, MAX_SEED)   # also the measures' and projections' seed
     for m in projections:
         check_choice("projections", m, ("tsne", "umap", "pca"))
     args = make_args(preset=preset, episodes=None, tasks=None, families=None,

@@ -15,7 +15,7 @@ from rsclviz.errors import RsclvizError
 # Upper bounds that keep one process inside an ordinary machine (say them in messages).
 MAX_THREADS = 256
 MAX_WORKERS = 64
-MAX_SEED = 2**63 - 1
+MAX_SEED = 2**32 - 1   # what every seeded library here accepts (UMAP, scikit-learn, numpy legacy)
 
 
 def check_int(name: str, v: Any, lo: int | None = None, hi: int | None = None,

@@ -149,7 +149,7 @@ def commands(fx) -> dict[str, tuple[list[str], dict]]:
             ["analyze", b, "--out", new, "--no-figures"],
             {"--k-cknna": bad_int(2, 1_000_000), "--k-knn": bad_int(1, 1_000_000),
              "--phases": bad_int(1), "--n-boot": bad_int(1, 1_000_000),
-             "--n-perm": bad_int(1, 1_000_000), "--seed": bad_int(0),
+             "--n-perm": bad_int(1, 1_000_000), "--seed": bad_int(0, 2**32 - 1),
              "--stride": bad_int(1), "--knn-metric": bad_choice(("euclidean", "cosine")),
              "--out": outs_dir}),
         "analyze --figures": (
@@ -171,14 +171,14 @@ def commands(fx) -> dict[str, tuple[list[str], dict]]:
         "pretrain-backbone": (
             ["pretrain-backbone", "--data", d, "--out", new, "--size", "tiny"],
             {"--steps": bad_int(1, 10_000_000), "--batch-size": bad_int(2, 1024),
-             "--threads": bad_int(1, 256), "--seed": bad_int(0),
+             "--threads": bad_int(1, 256), "--seed": bad_int(0, 2**32 - 1),
              "--size": bad_choice(("tiny", "small")), "--out": outs_dir,
              "--objective": bad_choice(("simclr", "grounding")), "--rollouts": bad_int(1, 1_000_000),
              "--workers": bad_int(1, 64)}),
         "train": (
             ["train", "--data", d, "--backbone", bb, "--out", new, "--size", "tiny", "--no-progress"],
             {"--steps": bad_int(1, 10_000_000), "--batch-size": st.one_of(bad_int(1, 4096), st.just("1000")),
-             "--seed": bad_int(0), "--threads": bad_int(1, 256),
+             "--seed": bad_int(0, 2**32 - 1), "--threads": bad_int(1, 256),
              "--size": bad_choice(("tiny", "small")), "--out": outs_dir, "--cache-dir": outs_dir}),
         "evaluate": (
             ["evaluate", "zero", "--episodes", "1", "--workers", "1"],
@@ -189,11 +189,12 @@ def commands(fx) -> dict[str, tuple[list[str], dict]]:
         "view": (
             ["view", b, "--save", new + ".rrd"],
             {"--projection": bad_choice(("pca", "umap", "tsne")), "--phases": bad_int(1),
-             "--jpeg-quality": bad_int(1, 95), "--window": bad_int(1), "--save": st.sampled_from(RRD_OUTS).map(
+             "--jpeg-quality": bad_int(1, 95), "--window": bad_int(1), "--seed": bad_int(0, 2**32 - 1),
+             "--save": st.sampled_from(RRD_OUTS).map(
                  lambda n: out_path(fx, n))}),
         "demo": (
             ["demo", "--out", new],
-            {"--stride": bad_int(1), "--workers": bad_int(1, 64), "--seed": bad_int(0),
+            {"--stride": bad_int(1), "--workers": bad_int(1, 64), "--seed": bad_int(0, 2**32 - 1),
              "--preset": bad_choice(("quick", "paper")), "--out": outs_dir}),
         "pipeline": (
             ["pipeline", "--out", new, "--size", "tiny"],

@@ -351,3 +351,18 @@ def test_multi_line_messages_and_warnings_become_one_line(monkeypatch, capsys):
     assert main(["warns"]) == 0
     assert capsys.readouterr().err == ("rsclviz: warning: RuntimeWarning: invalid value encountered "
                                        "in divide second line\n")
+
+
+@pytest.mark.parametrize("seed", ["-1", str(2**32)])
+def test_seeds_outside_what_umap_and_tsne_accept_are_refused_first(tmp_path, capsys, seed):
+    paths = write_arrays(tmp_path, n_ep=4, t=6)
+    bundle = tmp_path / "b.npz"
+    assert main(["bundle", "from-arrays", "--embeddings", str(paths["embeddings"]), "--states",
+                 str(paths["states"]), "--episode", str(paths["episode"]), "--out", str(bundle)]) == 0
+    capsys.readouterr()
+    bound = ">= 0" if seed == "-1" else "<= 4294967295 (the limit)"
+    for argv in (["view", str(bundle), "--save", str(tmp_path / "v.rrd"), "--projection", "umap"],
+                 ["analyze", str(bundle), "--out", str(tmp_path / "rep"), "--projections", "umap"]):
+        assert main(argv + [f"--seed={seed}"]) == 2
+        assert one_error(capsys) == f"rsclviz: error: --seed must be {bound}, got {seed}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["b.npz"] + [p.name for p in paths.values()])

@@ -84,6 +84,9 @@ def cache_key(x: np.ndarray, method: str, dim: int, seed: int, params: dict[str,
 def cache_path(x: np.ndarray, method: str = "pca", dim: int = 2, seed: int = 0,
                cache_root: str | os.PathLike | None = None, **params: Any) -> Path:
     """The cache file `project(x, method, dim, seed, **params)` reads and writes."""
+    from rsclviz.validate import MAX_SEED, check_int
+
+    check_int("seed", seed, 0, MAX_SEED)
     x = np.asarray(x)
     method, dim, full = _check(x, method, dim, params)
     return _path(cache_root, x, method, dim, seed, full)
@@ -118,6 +121,9 @@ def project(x: np.ndarray, method: str = "pca", dim: int = 2, seed: int = 0, cac
     Raises `RsclvizError` for an unknown method/dim/parameter, non-finite input, or too few
     samples for the method.
     """
+    from rsclviz.validate import MAX_SEED, check_int
+
+    check_int("seed", seed, 0, MAX_SEED)
     x = np.asarray(x)
     method, dim, full = _check(x, method, dim, params)
     x = np.ascontiguousarray(x, dtype=np.float32)

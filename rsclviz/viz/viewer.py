@@ -335,6 +335,9 @@ def prepare(bundles: list[Bundle], dataset: Any = None, report: dict | None = No
         raise RsclvizError(f"--jpeg-quality must be in 1..95, got {jpeg_quality}")
     if window < 1:
         raise RsclvizError(f"--window must be >= 1, got {window}")
+    from rsclviz.validate import MAX_SEED, check_int
+
+    check_int("seed", seed, 0, MAX_SEED)   # before any projection
     widths = {b.states.shape[1] for b in bundles}
     if len(widths) != 1:
         raise RsclvizError(f"view: the bundles' states have different widths {sorted(widths)}; "
