@@ -135,7 +135,8 @@ class TrainConfig:
 
         w = "config"
         check_choice("size", self.size, SIZES, w)
-        check_choice("rscl_reduction", self.rscl_reduction, ("mean", "sum"), w)
+        if self.rscl_reduction not in ("mean", "sum"):
+            bad(f"rscl_reduction must be 'mean' or 'sum', got {self.rscl_reduction!r}")
         check_choice("soft_target", self.soft_target, SOFT_TARGETS, w)
         check_choice("augmentation", self.augmentation, AUGMENTATIONS, w)
         check_choice("lambda_schedule", self.lambda_schedule, LAMBDA_SCHEDULES, w)
