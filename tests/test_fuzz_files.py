@@ -536,7 +536,7 @@ def test_checkpoint_config_without_backbone_or_with_zero_heads(fx):
         f"{run / 'config.json'}: needs 'backbone' with the backbone's 'path' and 'fingerprint'")
     shutil.copy(fx["run"] / "config.json", run / "config.json")
     edit_json(run / "config.json", lambda c: c["config"].update(dit_heads=0))
-    assert "dit_heads must be a positive integer, got 0" in one_line(cli(args))
+    assert "dit_heads must be >= 1, got 0" in one_line(cli(args))
     assert not (w / "x.npz").exists()
 
 

@@ -173,7 +173,7 @@ def commands(fx) -> dict[str, tuple[list[str], dict]]:
             {"--steps": bad_int(1, 10_000_000), "--batch-size": bad_int(2, 1024),
              "--threads": bad_int(1, 256), "--seed": bad_int(0, 2**32 - 1),
              "--size": bad_choice(("tiny", "small")), "--out": outs_dir,
-             "--objective": bad_choice(("simclr", "grounding")), "--rollouts": bad_int(1, 1_000_000),
+             "--objective": bad_choice(("simclr", "grounding")), "--scenes": bad_int(1, 1_000_000),
              "--workers": bad_int(1, 64)}),
         "train": (
             ["train", "--data", d, "--backbone", bb, "--out", new, "--size", "tiny", "--no-progress"],
