@@ -297,6 +297,10 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         raise RsclvizError(f"--batch must be >= 1, got {batch}")
     if seed < 0:
         raise RsclvizError(f"--seed must be >= 0, got {seed}")
+    from rsclviz.validate import MAX_SEED
+
+    if seed > MAX_SEED:
+        raise RsclvizError(f"--seed must be <= {MAX_SEED} (the limit), got {seed}")
     if states_from is None:
         specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
     else:

@@ -165,7 +165,7 @@ def commands(fx) -> dict[str, tuple[list[str], dict]]:
         "generate": (
             ["generate", "--out", new, "--episodes", "1", "--no-progress"],
             {"--image-size": st.one_of(below(16), above(1024), not_int),
-             "--episodes": bad_int(1), "--workers": bad_int(1, 64), "--seed": bad_int(0),
+             "--episodes": bad_int(1), "--workers": bad_int(1, 64), "--seed": bad_int(0, 2**32 - 1),
              "--tasks": bad_choice(("open_door", "pick_place", "reach")),
              "--families": st.sampled_from(["9", "x", "0,0", "-1"]), "--out": outs_dir}),
         "pretrain-backbone": (
@@ -183,7 +183,7 @@ def commands(fx) -> dict[str, tuple[list[str], dict]]:
         "evaluate": (
             ["evaluate", "zero", "--episodes", "1", "--workers", "1"],
             {"--workers": bad_int(1, 64), "--episodes": bad_int(1, 100_000),
-             "--execute": bad_int(1, 16), "--batch": bad_int(1, 256), "--seed": bad_int(0),
+             "--execute": bad_int(1, 16), "--batch": bad_int(1, 256), "--seed": bad_int(0, 2**32 - 1),
              "--task": bad_choice(("open_door", "pick_place", "reach")),
              "--families": st.sampled_from(["9", "x", "-1"]), "--out": outs_dir}),
         "view": (

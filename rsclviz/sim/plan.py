@@ -83,6 +83,10 @@ def make_args(*, preset: str | None, episodes: int | None, tasks: str | None, fa
         raise RsclvizError(f"--image-size must be in {MIN_IMAGE}..{MAX_IMAGE}, got {image_size}")
     if seed < 0:
         raise RsclvizError(f"--seed must be >= 0, got {seed}")
+    from rsclviz.validate import MAX_SEED
+
+    if seed > MAX_SEED:
+        raise RsclvizError(f"--seed must be <= {MAX_SEED} (the limit), got {seed}")
     task_list = parse_list(tasks, "tasks") or list(TASK_NAMES)
     for t in task_list:
         if t not in TASK_NAMES:
