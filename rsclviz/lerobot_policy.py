@@ -200,10 +200,16 @@ def _check_processor_files(p: Path) -> None:
     steps = spec.get("steps", []) if isinstance(spec, dict) else []
     for step in steps:
         name = step.get("state_file") if isinstance(step, dict) else None
-        if name and not (p / str(name)).resolve().is_relative_to(p.resolve()):
+        if not name:
+            continue
+        # lexical: in the hub cache the state files are symlinks to ../../blobs/<sha>
+        if not isinstance(name, str):
+            raise RsclvizError(f"{p}: policy_preprocessor.json: state_file must be a file name, "
+                               f"got {name!r}")
+        if os.path.isabs(name) or name.startswith("/") or ".." in Path(os.path.normpath(name)).parts:
             raise RsclvizError(f"{p}: policy_preprocessor.json names {name}, which is outside "
                                "the checkpoint directory; refusing to load it")
-        if name and not (p / name).is_file():
+        if not (p / name).is_file():
             raise RsclvizError(f"{p}: policy_preprocessor.json names {name}, which is missing")
 
 

@@ -476,15 +476,48 @@ def test_bad_dataset_metadata_is_one_line(fx, edit, message):
     assert str(d / "meta/info.json") in msg and message in msg, msg
 
 
-def test_data_path_through_a_symlink_outside_the_root_is_refused(fx, tmp_path):
+def test_a_hub_cache_snapshot_of_symlinks_into_blobs_opens_and_reads(fx, tmp_path):
+    """The Hugging Face hub cache: every file of snapshots/<rev>/ is a relative symlink to
+    ../../blobs/<sha>, outside the snapshot directory (regression: the paths were resolved and
+    every such file was refused as outside the dataset root)."""
+    import hashlib
+
+    from rsclviz.datasets.reader import open_dataset
+
+    repo = tmp_path / "hub/datasets--me--toy"
+    snap = repo / "snapshots/0123abcd"
+    for f in sorted(p for p in fx["data"].rglob("*") if p.is_file()):
+        blob = repo / "blobs" / hashlib.sha256(f.read_bytes()).hexdigest()
+        blob.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(f, blob)
+        link = snap / f.relative_to(fx["data"])
+        link.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(os.path.relpath(blob, link.parent), link)
+    data_file = snap / "data/chunk-000/file-000.parquet"
+    assert data_file.is_symlink() and not data_file.resolve().is_relative_to(snap.resolve())
+    rc, err = cli(["dataset", "info", snap])
+    assert rc == 0, err
+    got, want = open_dataset(snap), open_dataset(fx["data"])
+    assert got.num_episodes == want.num_episodes == 4 and got.cameras
+    a, b = got.load_episode(1), want.load_episode(1)
+    assert a.features.keys() == b.features.keys() and a.images.keys() == b.images.keys()
+    for k in a.features:
+        assert np.array_equal(a.features[k], b.features[k]), k
+    for k in a.images:
+        assert np.array_equal(a.images[k], b.images[k]), k
+
+
+@pytest.mark.parametrize("template", ["data/../../elsewhere/{chunk_index}-{file_index}.parquet",
+                                      "/tmp/{chunk_index}-{file_index}.parquet"])
+def test_a_template_that_climbs_out_or_is_absolute_is_refused(fx, template):
     w = fresh(fx, "reg-link")
     d = w / "data"
     shutil.copytree(fx["data"], d)
-    outside = tmp_path / "elsewhere"
-    shutil.move(d / "data", outside)
-    os.symlink(outside, d / "data")
-    msg = one_line(cli(["dataset", "info", d]))
-    assert "data/chunk-000/file-000.parquet points outside the dataset root" in msg
+    edit_json(d / "meta/info.json", lambda i: i.update(data_path=template))
+    rc, err = cli(["dataset", "info", d])
+    assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    path = template.format(chunk_index=0, file_index=0)
+    assert f"{d / 'meta/info.json'}: 'data_path': {path} points outside the dataset root {d}" in err
 
 
 def test_image_path_outside_the_root_is_refused(fx, tmp_path):
@@ -595,7 +628,30 @@ def test_lerobot_processor_state_file_outside_the_checkpoint_is_refused(tmp_path
         json.dumps({"steps": [{"state_file": "../x.safetensors"}]}))
     with pytest.raises(RsclvizError, match=r"names \.\./x\.safetensors, which is outside the checkpoint"):
         _check_processor_files(tmp_path / "ck")
+    (tmp_path / "ck/policy_preprocessor.json").write_text(
+        json.dumps({"steps": [{"state_file": str(tmp_path / "x.safetensors")}]}))
+    with pytest.raises(RsclvizError, match=r"x\.safetensors, which is outside the checkpoint"):
+        _check_processor_files(tmp_path / "ck")
     (tmp_path / "ck/s.safetensors").write_bytes(b"")
     (tmp_path / "ck/policy_preprocessor.json").write_text(
         json.dumps({"steps": [{"state_file": "s.safetensors"}]}))
     _check_processor_files(tmp_path / "ck")
+
+
+def test_lerobot_processor_state_files_may_be_hub_cache_blob_links(tmp_path):
+    """In the hub cache the checkpoint's files are symlinks to ../../blobs/<sha> (regression:
+    resolving them refused every such checkpoint)."""
+    from rsclviz.lerobot_policy import _check_processor_files
+
+    blob = tmp_path / "blobs/5e1f"
+    blob.parent.mkdir()
+    blob.write_bytes(b"")
+    snap = tmp_path / "snapshots/rev"
+    snap.mkdir(parents=True)
+    name = "policy_preprocessor_step_3_normalizer_processor.safetensors"
+    os.symlink(os.path.relpath(blob, snap), snap / name)
+    (snap / "policy_preprocessor.json").write_text(json.dumps({"steps": [{"state_file": name}]}))
+    _check_processor_files(snap)
+    (snap / "policy_preprocessor.json").write_text(json.dumps({"steps": [{"state_file": 3}]}))
+    with pytest.raises(RsclvizError, match="state_file must be a file name, got 3"):
+        _check_processor_files(snap)

@@ -102,10 +102,10 @@ def _template(info: dict[str, Any], key: str, root: Path, **fields: Any) -> Path
     if not isinstance(template, str):
         raise RsclvizError(f"{root / INFO_PATH}: missing {key!r} path template")
     try:
-        path = root / template.format(**fields)
+        relative = template.format(**fields)
     except (KeyError, IndexError, ValueError, AttributeError, TypeError) as e:
         raise RsclvizError(f"{root / INFO_PATH}: bad {key!r} template {template!r} ({e})") from None
-    return inside_root(root, path, f"{root / INFO_PATH}: {key!r}")
+    return inside_root(root, relative, f"{root / INFO_PATH}: {key!r}")
 
 
 def _video_keys(info: dict[str, Any]) -> list[str]:

@@ -42,9 +42,9 @@ def decode_image(data: bytes | None, path: str | None, root: Path, where: str) -
     if data is None:  # a file next to the data: it must stay inside the dataset
         from rsclviz.datasets.layout import inside_root
 
-        inside_root(root, root / str(path), f"{where}: image path")
+        file = inside_root(root, str(path), f"{where}: image path")
     try:
-        img = Image.open(io.BytesIO(data) if data is not None else root / str(path))
+        img = Image.open(io.BytesIO(data) if data is not None else file)
         if img.width * img.height > MAX_IMAGE_PIXELS:  # checked before decoding
             raise RsclvizError(f"{where}: image of {img.width} x {img.height} pixels, more than "
                                f"the limit of {MAX_IMAGE_PIXELS}")

@@ -10,7 +10,8 @@ A feature spec is LeRobot's `{"dtype": str, "shape": [..], "names": [..] | None}
 from __future__ import annotations
 
 import json
-from pathlib import Path
+import os
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
@@ -144,16 +145,17 @@ def check_features(features: Any, where: str) -> None:
                 raise RsclvizError(f"{where}: feature {key!r} has unknown dtype {spec['dtype']!r}") from None
 
 
-def inside_root(root: Path, path: Path, where: str) -> Path:
-    """`path` if it stays inside the dataset `root` once resolved (symlinks followed); a path
-    that leads outside is refused (RsclvizError naming `where`): a dataset reads only its own files."""
-    try:
-        real, base = path.resolve(), root.resolve()
-    except (OSError, RuntimeError) as e:
-        raise RsclvizError(f"{where}: cannot resolve {path} ({e})") from None
-    if not real.is_relative_to(base):
-        raise RsclvizError(f"{where}: {path} points outside the dataset root {root}; refusing to read it")
-    return path
+def inside_root(root: Path, relative: str, where: str) -> Path:
+    """`root / relative` for a path a dataset names (a formatted info.json template, an image
+    path): refused (RsclvizError naming `where`) when it is absolute or, normalised, climbs out
+    with a `..` part. The check is lexical: symlinks inside the dataset may point anywhere (the
+    Hugging Face hub cache links snapshots/<rev>/ files to ../../blobs/<sha>; data or videos
+    folders may be links to another disk)."""
+    rel = str(relative)
+    if os.path.isabs(rel) or PurePosixPath(rel).is_absolute() or ".." in Path(os.path.normpath(rel)).parts:
+        raise RsclvizError(f"{where}: {rel} points outside the dataset root {root} (absolute, or "
+                           "climbing out with '..'); refusing to read it")
+    return root / rel
 
 
 def read_json(path: Path) -> Any:
