@@ -458,7 +458,9 @@ def edit_json(path: Path, fn) -> None:
 @pytest.mark.parametrize("edit, message", [
     (lambda i: i.update(total_frames="48"), "'total_frames' must be an integer, got '48'"),
     (lambda i: i["features"]["observation.images.front"].update(shape=[16]),
-     "camera feature 'observation.images.front' shape must be [height, width, 3]"),
+     "camera feature 'observation.images.front' shape must be [height, width, channels]"),
+    (lambda i: i["features"]["observation.images.front"].update(shape=[16, 16, 2]),
+     "shape [16, 16, 2] has 2 channels, not 1 (grey, depth), 3 (RGB) or 4 (RGBA)"),
     (lambda i: i["features"]["observation.state"].update(shape=[0]),
      "feature 'observation.state' shape must be a list of positive integers, got [0]"),
     (lambda i: i["features"]["observation.state"].update(shape=[1 << 40]),
@@ -518,6 +520,45 @@ def test_a_template_that_climbs_out_or_is_absolute_is_refused(fx, template):
     assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, err
     path = template.format(chunk_index=0, file_index=0)
     assert f"{d / 'meta/info.json'}: 'data_path': {path} points outside the dataset root {d}" in err
+
+
+@pytest.mark.parametrize("channels, mode", [(1, "L"), (4, "RGBA")])
+def test_a_depth_or_rgba_camera_opens_and_decodes_to_rgb(fx, channels, mode):
+    """Regression: camera features had to have exactly 3 channels, so a dataset with a depth
+    [H, W, 1] or RGBA [H, W, 4] camera was refused at open."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from PIL import Image
+
+    from rsclviz.datasets.reader import open_dataset
+
+    w = fresh(fx, f"reg-ch{channels}")
+    d = w / "data"
+    shutil.copytree(fx["data"], d)
+    key = "observation.images.front"
+    edit_json(d / "meta/info.json", lambda i: i["features"][key].update(shape=[16, 16, channels]))
+    f = d / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(f)
+    rng = np.random.default_rng(channels)
+    pixels = rng.integers(0, 256, (t.num_rows, 16, 16, channels), dtype=np.uint8)
+    pngs = []
+    for p in pixels:
+        buf = io.BytesIO()
+        Image.fromarray(p[..., 0] if channels == 1 else p, mode=mode).save(buf, format="PNG")
+        pngs.append(buf.getvalue())
+    col = pa.StructArray.from_arrays([pa.array(pngs, pa.binary()), pa.nulls(t.num_rows, pa.string())],
+                                     names=["bytes", "path"])
+    pq.write_table(t.set_column(t.column_names.index(key), key, col), f)
+    rc, err = cli(["dataset", "info", d])
+    assert rc == 0, err
+    ds = open_dataset(d)
+    ep = ds.load_episode(0)
+    frames = ep.images["front"]
+    rows = np.flatnonzero(t.column("episode_index").to_numpy() == 0)
+    assert frames.shape == (len(rows), 16, 16, 3) and frames.dtype == np.uint8
+    want = np.stack([np.asarray(Image.fromarray(p[..., 0] if channels == 1 else p, mode=mode)
+                                .convert("RGB")) for p in pixels[rows]])
+    assert np.array_equal(frames, want)
 
 
 def test_image_path_outside_the_root_is_refused(fx, tmp_path):

@@ -4,7 +4,8 @@ A feature spec is LeRobot's `{"dtype": str, "shape": [..], "names": [..] | None}
 - numeric per-frame value of shape [D] -> dtype e.g. "float32", shape [D]; shape [1] means a
   scalar column (LeRobot stores shape-[1] features as plain scalars, not length-1 lists);
 - camera frames -> dtype "image" (PNG bytes in the parquet) or "video" (mp4 files),
-  shape [H, W, 3], names ["height", "width", "channels"].
+  shape [H, W, 3], names ["height", "width", "channels"] (1 or 4 channels are read too,
+  decoded to RGB).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ STANDARD_FEATURES: dict[str, dict[str, Any]] = {
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
 CAMERA_DTYPES = ("image", "video")
+CAMERA_CHANNELS = (1, 3, 4)  # grey or depth, RGB, RGBA: decoded to RGB
 IMAGE_NAMES = ["height", "width", "channels"]
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 
@@ -115,7 +117,8 @@ MAX_FEATURE_ELEMENTS = 1 << 26  # per frame and feature (a 4096 x 4096 x 4 image
 def check_features(features: Any, where: str) -> None:
     """info.json's 'features': every spec an object with a string dtype and a shape of positive
     integers (at most MAX_FEATURE_ELEMENTS elements per frame); camera features ("image",
-    "video") are [H, W, 3] or, with names starting "channels", [3, H, W]. Raises RsclvizError."""
+    "video") are [H, W, C] or, with names starting "channels", [C, H, W], C one of
+    CAMERA_CHANNELS (frames are decoded to RGB whatever C is). Raises RsclvizError."""
     if not isinstance(features, dict):
         raise RsclvizError(f"{where}: 'features' must map keys to {{dtype, shape}}")
     for key, spec in features.items():
@@ -132,12 +135,13 @@ def check_features(features: Any, where: str) -> None:
         if spec["dtype"] in CAMERA_DTYPES:
             if len(shape) != 3:
                 raise RsclvizError(f"{where}: camera feature {key!r} shape must be [height, width, "
-                                   f"3] (or [3, height, width]), got {shape}")
+                                   f"channels] (or [channels, height, width]), got {shape}")
             names = spec.get("names")
             first = isinstance(names, list) and len(names) == 3 and names[0] in ("channels", "channel", "c")
-            if (shape[0] if first else shape[2]) != 3:
-                raise RsclvizError(f"{where}: camera feature {key!r} shape {shape} does not have 3 "
-                                   "colour channels")
+            if (shape[0] if first else shape[2]) not in CAMERA_CHANNELS:
+                raise RsclvizError(f"{where}: camera feature {key!r} shape {shape} has "
+                                   f"{shape[0] if first else shape[2]} channels, not 1 (grey, "
+                                   "depth), 3 (RGB) or 4 (RGBA)")
         elif spec["dtype"] != "string":
             try:
                 np.dtype(spec["dtype"])
