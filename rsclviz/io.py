@@ -286,15 +286,47 @@ def _npy_header(f, where: str) -> tuple[tuple[int, ...], Any, int]:
             shape, _, dtype = npf.read_array_header_1_0(f)
         elif version == (2, 0):
             shape, _, dtype = npf.read_array_header_2_0(f)
+        elif version == (3, 0):  # 2.0 with a UTF-8 header (non-latin-1 field names)
+            shape, dtype = _npy_header_3_0(f)
         else:
             raise ValueError(f"unsupported .npy format version {version}")
-    except (ValueError, SyntaxError, TypeError, EOFError, OSError, UnicodeDecodeError) as e:
+    except (ValueError, SyntaxError, TypeError, EOFError, OSError, UnicodeDecodeError, KeyError,
+            IndexError, RecursionError) as e:
         raise RsclvizError(f"{where}: not a readable .npy array ({one_line(e)})") from None
     if dtype.hasobject:
         raise RsclvizError(f"{where}: holds Python objects (dtype {dtype}), which only unpickling "
                            "could read; store plain numeric or string arrays")
     nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize if shape else dtype.itemsize
     return tuple(shape), dtype, nbytes
+
+
+NPY_MAX_HEADER_SIZE = 10000  # numpy's own limit on what it hands to ast.literal_eval
+
+
+def _npy_header_3_0(f) -> tuple[tuple[int, ...], Any]:
+    """(shape, dtype) of a format 3.0 header (numpy's public readers stop at 2.0; numpy's own
+    `read_array` reads 3.0). Raises ValueError / EOFError for a malformed header."""
+    import ast
+    import struct
+
+    from numpy.lib import format as npf
+
+    raw = f.read(4)
+    if len(raw) != 4:
+        raise EOFError("the .npy header length is cut off")
+    (length,) = struct.unpack("<I", raw)
+    if length > NPY_MAX_HEADER_SIZE:
+        raise ValueError(f"header of {length} bytes, more than {NPY_MAX_HEADER_SIZE}")
+    text = f.read(length)
+    if len(text) != length:
+        raise EOFError("the .npy header is cut off")
+    header = ast.literal_eval(text.decode("utf-8"))
+    if (not isinstance(header, dict) or sorted(header) != ["descr", "fortran_order", "shape"]
+            or not isinstance(header["shape"], tuple)
+            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in header["shape"])
+            or not isinstance(header["fortran_order"], bool)):
+        raise ValueError(f"malformed header {header!r:.200}")
+    return header["shape"], npf.descr_to_dtype(header["descr"])
 
 
 def _check_declared(where: str, shape, dtype, nbytes: int, available: int | None) -> None:

@@ -434,6 +434,37 @@ def test_garbage_is_not_called_pickled_and_pickles_are_named(fx):
         read_npy(w / "o.npy")
 
 
+@pytest.mark.filterwarnings("ignore:Stored array in format 3.0")
+def test_npy_format_3_0_is_read_and_its_object_arrays_refused(fx):
+    """numpy writes format 3.0 (a UTF-8 header) for structured dtypes with non-latin-1 field
+    names; regression: such files were refused as an unsupported version."""
+    from numpy.lib import format as npf
+
+    from rsclviz.io import read_npy, read_npz
+
+    w = fresh(fx, "reg-npy3")
+    a = np.zeros(5, dtype=[("\u03b1", "<f4"), ("\u0436", "<i8")])
+    a["\u03b1"], a["\u0436"] = np.arange(5) / 2, np.arange(5) * 3
+    np.save(w / "s.npy", a)
+    with open(w / "s.npy", "rb") as f:
+        assert npf.read_magic(f) == (3, 0)
+    got = read_npy(w / "s.npy")
+    assert got.dtype == a.dtype and np.array_equal(got, a)
+    np.savez(w / "s.npz", s=a, plain=np.arange(3))
+    got = read_npz(w / "s.npz")
+    assert got["s"].dtype == a.dtype and np.array_equal(got["s"], a)
+    assert np.array_equal(got["plain"], np.arange(3))
+    np.save(w / "o.npy", np.zeros(2, dtype=[("\u0436", object)]), allow_pickle=True)
+    with open(w / "o.npy", "rb") as f:
+        assert npf.read_magic(f) == (3, 0)
+    with pytest.raises(RsclvizError, match=r"o\.npy: holds Python objects"):
+        read_npy(w / "o.npy")
+    raw = (w / "s.npy").read_bytes()
+    (w / "t.npy").write_bytes(raw[:12])  # the header cut off
+    with pytest.raises(RsclvizError, match=r"t\.npy: not a readable \.npy array"):
+        read_npy(w / "t.npy")
+
+
 def test_meta_at_a_missing_file_is_one_line(fx):
     w = fresh(fx, "reg-meta")
     b = Bundle.load(fx["bundle"])
