@@ -75,6 +75,24 @@ def test_backbone_save_load_roundtrip_and_corruption(tmp_path):
         load_backbone(tmp_path / "old.pt")
 
 
+def test_backbone_weights_error_without_a_message_is_one_line(tmp_path, monkeypatch):
+    """Regression: the message was str(e).splitlines()[0], an IndexError for an exception with
+    an empty message; multi-line messages are joined on one line."""
+    import torch.nn as nn
+
+    bb = Backbone(BackboneConfig.for_size("tiny", cameras=["x"]))
+    save_backbone(bb, tmp_path / "bb")
+    w = tmp_path / "bb" / "backbone.safetensors"
+    for text, want in (("", "()"), ("size mismatch\n\tfor a.weight", "(size mismatch for a.weight)")):
+        def boom(self, *a, text=text, **k):
+            raise RuntimeError(text)
+
+        monkeypatch.setattr(nn.Module, "load_state_dict", boom)
+        with pytest.raises(RsclvizError) as e:
+            load_backbone(tmp_path / "bb")
+        assert str(e.value) == f"{w}: cannot load backbone weights {want}"
+
+
 def test_pretraining_frames_are_strided_to_fit_the_memory_budget(tmp_path):
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.train.pretrain import _load_frames, pretrain_backbone

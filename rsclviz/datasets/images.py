@@ -11,6 +11,7 @@ import pyarrow as pa
 from PIL import Image
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
 
 # zlib level 1: lossless like any PNG, ~2x faster to write than the default level 6 and only a
 # few percent larger on rendered frames.
@@ -55,7 +56,7 @@ def decode_image(data: bytes | None, path: str | None, root: Path, where: str) -
         raise
     except (OSError, ValueError, SyntaxError, EOFError, Image.DecompressionBombError) as e:
         # PIL: UnidentifiedImageError is an OSError; damaged PNG chunks raise SyntaxError
-        raise RsclvizError(f"{where}: cannot decode image ({' '.join(str(e).split())})") from None
+        raise RsclvizError(f"{where}: cannot decode image ({one_line(e)})") from None
 
 
 def decode_image_column(column: pa.Array | pa.ChunkedArray, root: Path, where: str) -> np.ndarray:

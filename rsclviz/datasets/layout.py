@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # files per chunk directory (LeRobot default)
@@ -169,7 +170,7 @@ def read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise RsclvizError(f"{path}: not valid JSON ({' '.join(str(e).split()) or 'nested too deeply'})") from None
+        raise RsclvizError(f"{path}: not valid JSON ({one_line(e) or 'nested too deeply'})") from None
 
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:

@@ -8,6 +8,7 @@ import av
 import numpy as np
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
 
 
 def decode_frames(path: Path, n_frames: int, fps: float, start_s: float = 0.0) -> np.ndarray:
@@ -38,7 +39,7 @@ def decode_frames(path: Path, n_frames: int, fps: float, start_s: float = 0.0) -
         raise RsclvizError(f"{path}: no video stream") from None
     except (av.error.FFmpegError, OSError, ValueError, EOFError) as e:
         reason = getattr(e, "strerror", None) or str(e)  # str(e) repeats the file name
-        raise RsclvizError(f"{path}: cannot decode video ({' '.join(str(reason).split())})") from None
+        raise RsclvizError(f"{path}: cannot decode video ({one_line(reason)})") from None
     got = sum(f is not None for f in frames)
     if got != n_frames:
         raise RsclvizError(f"{path}: decoded {got} of {n_frames} frames from t={start_s:g}s")

@@ -33,6 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
 
 WEIGHTS = "backbone.safetensors"
 META = "backbone.json"
@@ -264,12 +265,12 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
             cfg = BackboneConfig.for_size(c.pop("size", "small"), **c)
             model = Backbone(cfg)
         except (KeyError, TypeError, ValueError, ZeroDivisionError, RuntimeError) as e:
-            raise RsclvizError(f"{p / META}: no valid backbone 'config' ({' '.join(str(e).split())})") from None
+            raise RsclvizError(f"{p / META}: no valid backbone 'config' ({one_line(e)})") from None
         check_safetensors(wpath)
         try:
             model.load_state_dict(load_file(str(wpath)))
         except (RuntimeError, Exception) as e:  # noqa: BLE001 - safetensors raises several types
-            raise RsclvizError(f"{wpath}: cannot load backbone weights ({str(e).splitlines()[0]})") from None
+            raise RsclvizError(f"{wpath}: cannot load backbone weights ({one_line(e)})") from None
         model.fingerprint = sha
         return freeze(model)
     if (p / "config.json").is_file() and "model_type" in _read_json(p / "config.json", dict):

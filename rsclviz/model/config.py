@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
 
 SIZES = ("tiny", "small")
 SOFT_TARGETS = ("state", "none", "next_action", "next_action_seq")
@@ -34,7 +35,7 @@ def read_toml(path: str | os.PathLike) -> dict[str, Any]:
     except OSError as e:
         raise RsclvizError(f"{path}: cannot read config ({e.strerror})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise RsclvizError(f"{path}: invalid TOML ({' '.join(str(e).split())})") from None
+        raise RsclvizError(f"{path}: invalid TOML ({one_line(e)})") from None
 
 
 @dataclass

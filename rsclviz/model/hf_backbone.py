@@ -25,6 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import one_line
 from rsclviz.model.backbone import BackboneOutput, freeze, sinusoid, word_ids
 
 
@@ -77,7 +78,7 @@ class HFBackbone(nn.Module):
         try:
             model = transformers.AutoModel.from_pretrained(path, local_files_only=True, use_safetensors=True)
         except (OSError, ValueError) as e:
-            raise RsclvizError(f"{path}: cannot load the Hugging Face model ({str(e).splitlines()[0]})") from None
+            raise RsclvizError(f"{path}: cannot load the Hugging Face model ({one_line(e)})") from None
         if hasattr(model, "vision_model") and not hasattr(model.config, "image_size"):
             model = model.vision_model
         return freeze(cls(model, path, list(cameras), **kw))

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import make_temp_dir
+from rsclviz.io import make_temp_dir, one_line
 
 FORMAT = 1
 TOKENS, ROWS, META = "tokens.npy", "rows.npy", "meta.json"
@@ -109,7 +109,7 @@ class FeatureCache:
                 want, sha = list(meta["shapes"][name]), meta["sha256"][name]
                 arr = np.load(p, mmap_mode="r", allow_pickle=False)
             except (ValueError, OSError, KeyError, TypeError, EOFError) as e:
-                return f"{name} unreadable ({' '.join(str(e).split())})"
+                return f"{name} unreadable ({one_line(e)})"
             if list(arr.shape) != want:
                 return f"{name} has shape {list(arr.shape)}, expected {want}"
             if _sha_file(p) != sha:

@@ -43,7 +43,7 @@ import numpy as np
 
 from rsclviz.bundle import Bundle
 from rsclviz.errors import RsclvizError
-from rsclviz.io import atomic_path
+from rsclviz.io import atomic_path, one_line
 
 COLOURINGS = ("phase", "scene", "episode")
 COLOURING_TITLES = {"phase": "task phase", "scene": "scene family", "episode": "episode"}
@@ -204,7 +204,7 @@ def load_report(path: str | os.PathLike) -> dict:
     try:
         report = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise RsclvizError(f"{path}: not a readable JSON report ({' '.join(str(e).split())})") from None
+        raise RsclvizError(f"{path}: not a readable JSON report ({one_line(e)})") from None
     if not isinstance(report, dict) or not isinstance(report.get("representations"), list):
         raise RsclvizError(f"{path}: not an rsclviz report (no 'representations' list)")
     return report
