@@ -473,15 +473,6 @@ def _open_head(path: Path, hint: str) -> bytes:
         raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)}){hint}") from None
 
 
-def load_array_file(path: str | os.PathLike, kind: str, hint: str = ""):
-    """An .npy array (ndarray) or .npz archive (dict of arrays), by the file's contents, read with
-    `read_npy` / `read_npz` (no pickles, sizes bounded); problems raise RsclvizError. `kind`
-    (".npy", ".npz") is the format the caller expects, `hint` is appended to messages."""
-    path = Path(path)
-    head = _open_head(path, hint)
-    return read_npz(path, hint) if _file_kind(path, head) == "npz" else read_npy(path, hint)
-
-
 def one_line(e: BaseException | str) -> str:
     """An exception's message (or a text) on one line: whitespace runs, newlines included, become
     one space (third-party messages, e.g. pyarrow's, span several lines)."""

@@ -69,6 +69,26 @@ def test_nan_input_is_one_line_exit_2_and_no_file(tmp_path, capsys):
     assert "'embeddings'" in one_error_line(capsys)
 
 
+def test_an_npz_given_as_embeddings_is_refused_before_it_is_read(tmp_path, capsys, monkeypatch):
+    """Regression: the .npy options went through a reader of both formats, which decompressed a
+    whole .npz before refusing it."""
+    import rsclviz.io
+
+    p = write_arrays(tmp_path)
+    np.savez_compressed(tmp_path / "e.npz", embeddings=np.load(p["embeddings"]))
+
+    def never(*a, **k):
+        raise AssertionError("the archive was read")
+
+    monkeypatch.setattr(rsclviz.io, "read_npz", never)
+    out = tmp_path / "b.npz"
+    rc = main(["bundle", "from-arrays", "--embeddings", str(tmp_path / "e.npz"), "--states",
+               str(p["states"]), "--episode", str(p["episode"]), "--out", str(out)])
+    assert rc == 2 and not out.exists()
+    assert one_error_line(capsys).endswith(
+        f"{tmp_path / 'e.npz'}: an .npz archive, expected a single .npy array (--embeddings)")
+
+
 @pytest.mark.parametrize("args_fn,needle", [
     (lambda b, t: ["analyze", str(b), "--out", str(t / "r"), "--k-cknna", "200"], "too few"),
     (lambda b, t: ["analyze", str(t / "missing.npz"), "--out", str(t / "r")], "no such file"),

@@ -12,14 +12,11 @@ import typer
 from rsclviz.bundle import Bundle, parse_meta
 from rsclviz.cli.app import app, bundle_app
 from rsclviz.errors import RsclvizError
-from rsclviz.io import load_array_file
+from rsclviz.io import read_npy
 
 
 def _load_npy(path: Path, what: str) -> np.ndarray:
-    arr = load_array_file(path, ".npy", hint=f" (--{what})")
-    if not isinstance(arr, np.ndarray):
-        raise RsclvizError(f"{path}: expected a single .npy array for --{what}, got an .npz archive")
-    return arr
+    return read_npy(path, hint=f" (--{what})")  # an .npz is refused from its first bytes
 
 
 def _frames_from_order(episode: np.ndarray) -> np.ndarray:
