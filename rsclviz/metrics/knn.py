@@ -126,7 +126,7 @@ def phase_accuracy(bundle, k: int = 5, n_phases: int = 32, metric: str = "euclid
                    n_boot: int = 1000, seed: int = 0, phases=None) -> KNNResult:
     """Task-phase KNN accuracy of a `Bundle`: DTW phase labels from its states, neighbours from
     other episodes of the same group. phases: the bundle's `PhaseLabels` when already computed
-    (`rsclviz.metrics.phase.bundle_phases`), else they are computed here."""
+    (`rsclviz.report.bundle_phases`), else they are computed here."""
     from rsclviz.metrics.phase import phase_labels
 
     groups = bundle.groups
