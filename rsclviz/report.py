@@ -69,8 +69,11 @@ def _memo(cache: dict | None, key: tuple, fn: Callable[[], Any]) -> Any:
     return cache[key]
 
 
-def _states_key(states: np.ndarray, episode: np.ndarray, *extra: Any) -> tuple:
-    return (states.tobytes(), episode.tobytes(), *extra)
+def _key(*parts: Any) -> tuple:
+    """A cache key of arrays (each by dtype, shape and bytes: equal bytes of another shape or
+    dtype, e.g. states [N, 6] and [N/2, 12], are another key) and plain values."""
+    return tuple(("ndarray", p.dtype.str, p.shape, np.ascontiguousarray(p).tobytes())
+                 if isinstance(p, np.ndarray) else p for p in parts)
 
 
 def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol,
@@ -80,7 +83,7 @@ def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol,
     mode = _null_mode(episode)
     for label, excl in (("all", None), ("cross_episode", episode)):
         ga = knn_graph(a, k, "cosine", exclude=excl)
-        gb = _memo(cache, _states_key(b, episode, "graph", k, label),
+        gb = _memo(cache, _key(b, episode, "graph", k, label),
                    lambda excl=excl: knn_graph(b, k, "cosine", exclude=excl))
         res = cknna_from_graphs(ga, gb, cross_episode=excl is not None)
         entry = {"value": res.value, "ties_embeddings": res.ties_a, "ties_states": res.ties_b}
@@ -97,16 +100,19 @@ def _cknna_block(a: np.ndarray, b: np.ndarray, episode: np.ndarray, p: Protocol,
     return out
 
 
-def bundle_phases(bundles: list[Bundle], n_phases: int = 32) -> list[PhaseLabels]:
+def bundle_phases(bundles: list[Bundle], n_phases: int = 32,
+                  status: Callable[[str], None] | None = None) -> list[PhaseLabels]:
     """`phase_labels` of each bundle, computed once per distinct (states, episode, groups):
     bundles of one dataset share their states, so an analysis aligns them (DTW) once and hands
-    the labels to the report (`build_report(phases=...)`), the figures and the viewer."""
+    the labels to the report (`build_report(phases=...)`), the figures and the viewer.
+    status: called with "<bundle name>: task phases (DTW)" before each alignment."""
     done: dict[tuple, PhaseLabels] = {}
     out = []
     for b in bundles:
-        key = tuple((a.dtype.str, a.shape, a.tobytes())
-                    for a in map(np.ascontiguousarray, (b.states, b.episode, b.groups)))
+        key = _key(b.states, b.episode, b.groups)
         if key not in done:
+            if status is not None:
+                status(f"{b.name}: task phases (DTW)")
             try:
                 done[key] = phase_labels(b.states, b.episode, b.groups, n_phases)
             except ValueError as e:
@@ -140,10 +146,10 @@ def measure_bundle(bundle: Bundle, protocol: Protocol = Protocol(),
     try:
         say("CKNNA")
         ck = _cknna_block(bundle.embeddings, bundle.states, bundle.episode, p, cache)
-        say("task phases (DTW)")
         groups = bundle.groups
         if phases is None:
-            phases = _memo(cache, _states_key(bundle.states, bundle.episode, groups.tobytes(), p.n_phases),
+            say("task phases (DTW)")
+            phases = _memo(cache, _key(bundle.states, bundle.episode, groups, "phases", p.n_phases),
                            lambda: phase_labels(bundle.states, bundle.episode, groups, p.n_phases))
         say("phase KNN")
         knn = dict(k=p.k_knn, metric=p.knn_metric, n_boot=p.n_boot, seed=p.seed)

@@ -133,7 +133,7 @@ def analyze(
             from rsclviz.viz.figures import task_rows
 
             task_rows(b, figure_task)  # a bad --figure-task fails before any output
-    stages_per = 5
+    stages_per = 4  # task phases (DTW; once per distinct states), CKNNA, phase KNN, scene KNN
     with make_progress() as progress:
         task = progress.add_task("analyze", total=stages_per * len(bundles), info="")
 
@@ -143,7 +143,8 @@ def analyze(
 
         from rsclviz.report import bundle_phases
 
-        phases = bundle_phases(bundles, protocol.n_phases)  # once: the report and the figures share them
+        # once: the report and the figures share them
+        phases = bundle_phases(bundles, protocol.n_phases, status=status)
         report = build_report(bundles, protocol, status=status, phases=phases)
         progress.update(task, completed=stages_per * len(bundles), info="done")
     from rsclviz.io import staged_outputs
