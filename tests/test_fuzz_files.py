@@ -154,9 +154,14 @@ def npy_bytes(shape, descr="<f4", data=b"") -> bytes:
 @FUZZ
 @given(shape=st.lists(st.integers(0, 1 << 40), min_size=1, max_size=3),
        pad=st.integers(0, 64), compressed=st.booleans())
+@example(shape=[4], pad=16, compressed=False)  # exactly the declared data: it loads
+@example(shape=[3, 0], pad=0, compressed=True)  # no elements, no data: it loads
+@example(shape=[2], pad=12, compressed=False)  # more data than declared
 def test_fuzz_declared_shapes_are_bounded_before_allocation(fx, shape, pad, compressed):
     """Any declared shape: either the data is really there (then it loads) or a one-line error
     says the file is truncated, before anything of that size is allocated."""
+    from rsclviz.io import read_npz
+
     w = fresh(fx, "shape")
     p = w / "b.npz"
     n = int(np.prod(shape, dtype=object)) * 4
@@ -164,10 +169,23 @@ def test_fuzz_declared_shapes_are_bounded_before_allocation(fx, shape, pad, comp
         z.writestr("embeddings.npy", npy_bytes(shape, data=b"\0" * pad))
         for k in ("states", "episode", "frame"):
             z.writestr(f"{k}.npy", npy_bytes((3,), "<i8", b"\0" * 24))
+    if n == pad:
+        got = read_npz(p)
+        assert sorted(got) == ["embeddings", "episode", "frame", "states"]
+        e = got["embeddings"]
+        assert e.shape == tuple(shape) and e.dtype == np.float32 and not e.any()
+    else:
+        with pytest.raises(RsclvizError) as e:
+            read_npz(p)
+        msg = str(e.value)
+        assert msg.startswith(f"{p}: member 'embeddings.npy': ") and "\n" not in msg, msg
+        if n > pad:
+            assert "truncated or corrupt: its header declares shape" in msg, msg
+        else:
+            assert "damaged (trailing bytes after the array data)" in msg, msg
+    # as a bundle: a loaded [4] or [3, 0] embeddings array does not fit 3 states either way
     rc, err = cli(["bundle", "info", p])
     assert rc == 2 and len(err.strip().splitlines()) == 1 and str(p) in err, err
-    if n > pad:
-        assert "truncated or corrupt" in err and "'embeddings.npy'" in err, err
 
 
 # -- datasets (parquet, JSON) -----------------------------------------------------------------

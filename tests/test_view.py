@@ -374,7 +374,22 @@ def test_check_serve_port_in_use(bind):
         with pytest.raises(RsclvizError) as e:
             check_serve(free, taken, bind)
         assert str(e.value) == f"web_port: port {taken} is in use on {bind}"
-    assert check_serve(free, taken, "[::1]" if socket.has_ipv6 else bind) in ("::1", bind)
+    if _has_ipv6_loopback():
+        assert check_serve(free, taken, "[::1]") == "::1"
+    else:
+        assert check_serve(free, taken, bind) == bind
+
+
+def _has_ipv6_loopback() -> bool:
+    """Whether ::1 is configured (socket.has_ipv6 only says Python was built with IPv6)."""
+    if not socket.has_ipv6:
+        return False
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_STREAM) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
 
 
 @pytest.mark.parametrize("args, message", [
