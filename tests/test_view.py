@@ -272,6 +272,77 @@ def test_cli_spawn_without_display(bundles, monkeypatch, capsys):
     assert "--spawn needs a display" in capsys.readouterr().err
 
 
+def _fake_viewer_cli(tmp_path: Path) -> tuple[Path, Path]:
+    """A `rerun` for RERUN_CLI_PATH that records its arguments and runs the real CLI's gRPC
+    server with them (`--serve-grpc`: the viewer's server without a window, which needs no
+    display); exec keeps the pid, so its listening sockets are the process's own."""
+    from rsclviz.viz.serve import rerun_cli_path
+
+    real, args = rerun_cli_path(), tmp_path / "args.txt"
+    fake = tmp_path / "rerun"
+    fake.write_text(f'#!/bin/sh\nprintf "%s\\n" "$@" > "{args}"\nexec "{real}" --serve-grpc "$@"\n')
+    fake.chmod(0o755)
+    return fake, args
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the listening sockets in /proc")
+def test_spawn_starts_the_viewer_on_loopback_only(tmp_path, bundles, monkeypatch):
+    """Regression (issue 15): RecordingStream.spawn starts `rerun --port N`, whose gRPC server
+    (the whole recording) listens on 0.0.0.0. The viewer is started with --bind 127.0.0.1, gets
+    the recording and stays open after spawn_recording returns."""
+    from rsclviz.viz.serve import listening_addresses
+
+    fake, args = _fake_viewer_cli(tmp_path)
+    monkeypatch.setenv("RERUN_CLI_PATH", str(fake))
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setenv("RERUN_ANALYTICS", "off")
+    data = viewer.prepare([bundles[0]], n_phases=4)
+    port = _free_port()
+    before = _children(os.getpid())
+    viewer.spawn_recording(data, port=port)
+    (pid,) = _children(os.getpid()) - before
+    try:
+        argv = args.read_text().splitlines()
+        assert argv[argv.index("--bind") + 1] == "127.0.0.1"
+        assert argv[argv.index("--port") + 1] == str(port) and "--expect-data-soon" in argv
+        assert _listeners(port) == {("127.0.0.1", port)}
+        assert listening_addresses(pid, (port,)) == {port: {"127.0.0.1"}}
+        assert _refused("127.0.0.2", port)
+        time.sleep(0.5)
+        assert not _gone(pid)  # left open for the user
+    finally:
+        os.kill(pid, 15)
+        os.waitpid(pid, 0)
+
+
+def test_spawn_without_a_usable_display_is_one_line(bundles, monkeypatch, capsys):
+    """DISPLAY set but no X server there: the viewer listens, then exits; the error is one line
+    (the viewer's own) and no viewer is left running."""
+    monkeypatch.setenv("DISPLAY", ":4242")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setenv("RERUN_ANALYTICS", "off")
+    monkeypatch.setattr(sys, "platform", "linux")
+    port = _free_port()
+    before = _children(os.getpid())
+    assert main(["view", bundles[0].source, "--spawn", "--phases", "4", "--grpc-port", str(port)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith("rsclviz: error: the Rerun viewer "), err
+    assert all(_gone(p) for p in _children(os.getpid()) - before)
+    assert _listeners(port) == set()
+
+
+def test_cli_spawn_port_in_use_is_checked_before_any_work(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("DISPLAY", ":0")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        taken = s.getsockname()[1]
+        assert main(["view", str(tmp_path / "missing.npz"), "--spawn", "--grpc-port", str(taken)]) == 2
+    assert capsys.readouterr().err == (f"rsclviz: error: --grpc-port: {taken} is in use on 127.0.0.1 "
+                                       "(another Rerun viewer?); close it or pick another port\n")
+
+
 def test_dataset_mismatch_is_one_line(tmp_path, dataset_dir):
     b = Bundle(np.zeros((3, 2), np.float32), np.zeros((3, 2), np.float32), np.array([7, 7, 7]),
                np.array([0, 1, 2]), source=str(tmp_path / "b.npz"))
@@ -468,6 +539,73 @@ def test_serve_listens_on_loopback_only_and_stops(tmp_path, bundles, capsys):
     assert _listeners(grpc, web) == set()
     assert check_serve(grpc, web) == "127.0.0.1"  # both ports free again
     server.stop()  # idempotent
+
+
+def test_the_child_between_fork_and_exec_only_calls_prctl(monkeypatch):
+    """Regression: the preexec function imported ctypes and dlopen'ed libc in the forked child of
+    a multithreaded parent (a deadlock risk); prctl is resolved in the parent, the child only
+    calls it."""
+    import builtins
+
+    from rsclviz.viz import serve
+
+    prctl = serve._prctl()
+    assert prctl is not None and callable(prctl)  # Linux: resolved in this (the parent) process
+    calls = []
+
+    def no_imports(*a, **k):
+        raise AssertionError(f"import in the child: {a[0]}")
+
+    monkeypatch.setattr(builtins, "__import__", no_imports)
+    serve._die_with_parent(os.getppid(), lambda *a: calls.append(a))
+    monkeypatch.undo()
+    assert calls == [(1, 15)]  # PR_SET_PDEATHSIG, SIGTERM
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="Linux: PDEATHSIG and /proc")
+def test_a_killed_parent_leaves_no_server_and_nothing_on_disk(tmp_path):
+    """SIGKILL to the serving process: its rerun dies with it (PDEATHSIG) and no log folder is
+    left in the temp dir (regression: the log lived in an rsclviz-serve-* folder that only a
+    finalizer removed)."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    code = ("import os, signal, sys\n"
+            "from rsclviz.viz.serve import start_server\n"
+            f"s = start_server({_free_port()}, {_free_port()})\n"
+            "assert os.readlink(f'/proc/{s.pid}/fd/1').endswith(' (deleted)')  # unnamed\n"
+            "print(s.pid, flush=True)\n"
+            "os.kill(os.getpid(), signal.SIGKILL)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "TMPDIR": str(tmp), "RERUN_ANALYTICS": "off"})
+    assert proc.returncode == -9, proc.stderr
+    pid = int(proc.stdout.split()[0])
+    deadline = time.time() + 20
+    while not _gone(pid) and time.time() < deadline:
+        time.sleep(0.1)
+    assert _gone(pid)
+    assert list(tmp.iterdir()) == []
+
+
+def test_log_tail_reads_the_log_back_without_moving_the_childs_offset(tmp_path):
+    from rsclviz.viz import serve
+
+    log = __import__("tempfile").TemporaryFile()
+    log.write(b"\x1b[32m INFO\x1b[0m first\n2026 ERROR something broke\nlast line\n")
+    log.flush()
+    end = log.tell()
+
+    class P:
+        pid, returncode = 0, None
+
+        def poll(self):
+            return None
+
+    server = serve.RerunServer(P(), log, "127.0.0.1", 1, None)
+    assert server.log_tail() == "last line"
+    assert server._failure() == "2026 ERROR something broke"
+    assert log.tell() == end  # the child appends where it left off
+    server.release()
+    assert log.closed and server.log_tail() == ""
 
 
 def test_serve_refuses_a_port_taken_after_the_check(monkeypatch):

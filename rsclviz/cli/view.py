@@ -75,6 +75,12 @@ def view(
         if not has_display():
             raise RsclvizError("--spawn needs a display (DISPLAY/WAYLAND_DISPLAY are not set); "
                                "use --save FILE.rrd or --serve instead")
+        from rsclviz.viz.serve import check_port
+
+        try:
+            check_port(grpc_port)  # before any work
+        except RsclvizError as e:
+            raise RsclvizError("--grpc-port" + str(e)[len("port"):]) from None
 
     from rsclviz.bundle import Bundle
     from rsclviz.progress import make_progress

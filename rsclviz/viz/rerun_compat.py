@@ -3,10 +3,11 @@
 rsclviz runs beside lerobot 0.4.x, which pins `rerun-sdk>=0.24,<0.27`, and on current releases
 (tests pass on 0.24, 0.26 and 0.41). Everything else it uses (RecordingStream, send_columns /
 TimeColumn, Scalars / SeriesLines, EncodedImage, AnnotationContext, the blueprint containers and
-views, spawn) is called the same way across that range. On 0.24 .. 0.26 the layout loses two
+views) is called the same way across that range. On 0.24 .. 0.26 the layout loses two
 touches: the 3-D views' initial eye and (before 0.26) the time panel's timeline. `serve_grpc` /
-`serve_web_viewer` take no bind address anywhere in the range (both listen on 0.0.0.0), so
-`--serve` runs the bundled CLI instead (`rsclviz.viz.serve`).
+`serve_web_viewer` take no bind address anywhere in the range (both listen on 0.0.0.0), nor
+does `spawn` (its viewer's gRPC server listens on 0.0.0.0), so `--serve` and `--spawn` run the
+bundled CLI instead (`rsclviz.viz.serve`).
 """
 
 from __future__ import annotations

@@ -14,7 +14,12 @@ process dies). The SDK streams the recording into it; the proxy replays it to ea
 Ports and the bind address are checked (`check_serve`) before any work; the server counts as up
 only once its own process holds both listening sockets (Linux: /proc; elsewhere: both ports
 answer), because a rerun whose gRPC port is taken keeps running with only its web viewer (0.24,
-0.26).
+0.26). The process's output goes to an unnamed temporary file (read back for error messages;
+nothing on disk outlives it, however this process ends).
+
+The native viewer (`view --spawn`) is the same CLI (`start_viewer`): `RecordingStream.spawn`
+starts `rerun --port N`, whose gRPC server listens on the CLI's default 0.0.0.0; started here
+with `--bind 127.0.0.1`, detached, and left open once the recording is in (`release()`).
 """
 
 from __future__ import annotations
@@ -22,8 +27,8 @@ from __future__ import annotations
 import errno
 import ipaddress
 import os
+import functools
 import re
-import shutil
 import signal
 import socket
 import subprocess
@@ -38,6 +43,7 @@ from rsclviz.errors import RsclvizError
 
 LOOPBACK = "127.0.0.1"
 WHAT_IS_SERVED = "the whole recording: embeddings, states, camera frames"
+LOG_READ_LIMIT = 1 << 20  # what log_tail / _failure read of the rerun process's output
 
 
 def check_serve(grpc_port: int, web_port: int, bind: str = LOOPBACK) -> str:
@@ -120,13 +126,29 @@ def rerun_cli_path() -> str:
     return str(exe)
 
 
-def _die_with_parent(parent: int) -> None:  # runs in the child between fork and exec
+@functools.lru_cache(maxsize=1)
+def _prctl():
+    """libc's prctl, resolved in the parent (None where there is none): the child between fork
+    and exec of a multithreaded parent may only call it, not import or dlopen anything."""
+    if not sys.platform.startswith("linux"):
+        return None
     try:
         import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except Exception:
-        pass
+        fn = ctypes.CDLL(None, use_errno=True).prctl
+        fn.argtypes, fn.restype = [ctypes.c_int, ctypes.c_ulong], ctypes.c_int
+        return fn
+    except (OSError, AttributeError):
+        return None
+
+
+PR_SET_PDEATHSIG = 1
+_SIGTERM = int(signal.SIGTERM)
+
+
+def _die_with_parent(parent: int, prctl) -> None:  # runs in the child between fork and exec
+    if prctl is not None:
+        prctl(PR_SET_PDEATHSIG, _SIGTERM)
     if os.getppid() != parent:  # the parent died before prctl
         os._exit(1)
 
@@ -185,16 +207,16 @@ class RerunServer:
     On Linux the process also gets SIGTERM when the thread that started it ends (PDEATHSIG):
     start it from a thread that outlives its use (the main thread, as the CLI does)."""
 
-    def __init__(self, proc: subprocess.Popen, tmpdir: str, log, bind: str, grpc_port: int,
-                 web_port: int) -> None:
+    def __init__(self, proc: subprocess.Popen, log, bind: str, grpc_port: int,
+                 web_port: int | None) -> None:
         self.proc, self.bind, self.grpc_port, self.web_port = proc, bind, grpc_port, web_port
-        self._log_path = Path(tmpdir) / "rerun.log"
+        self._log = log  # an unnamed temporary file (nothing on disk to leak)
         addr = ipaddress.ip_address(bind)
         local = ("::1" if addr.version == 6 else LOOPBACK) if addr.is_unspecified else bind
         self.uri = f"rerun+http://{_hostport(local, grpc_port)}/proxy"
         self.url_host = socket.gethostname() if addr.is_unspecified else local
         self.url: str | None = None  # the web viewer URL, once a recording is in (serve_recording)
-        self._finalizer = weakref.finalize(self, _shutdown, proc, tmpdir, log)
+        self._finalizer = weakref.finalize(self, _shutdown, proc, log)
 
     @property
     def pid(self) -> int:
@@ -204,29 +226,49 @@ class RerunServer:
     def running(self) -> bool:
         return self.proc.poll() is None
 
+    @property
+    def ports(self) -> tuple[int, ...]:
+        return (self.grpc_port,) if self.web_port is None else (self.grpc_port, self.web_port)
+
+    def _log_text(self, limit: int = LOG_READ_LIMIT, tail: bool = False) -> str:
+        """The first (or, with `tail`, the last) `limit` bytes the rerun process wrote, ANSI
+        colours stripped; '' once the log is closed."""
+        try:
+            data = _read_log(self._log, limit, tail)
+        except (OSError, ValueError):  # ValueError: closed
+            return ""
+        return _ANSI.sub("", data.decode("utf-8", errors="replace"))
+
     def log_tail(self) -> str:
         """The last line the rerun process wrote (ANSI colours stripped), or ''."""
-        try:
-            lines = [x for x in _ANSI.sub("", self._log_path.read_text(errors="replace")).splitlines()
-                     if x.strip()]
-        except OSError:
-            return ""
+        lines = [x for x in self._log_text(tail=True).splitlines() if x.strip()]
         return lines[-1].strip() if lines else ""
 
     def _failure(self) -> str | None:
-        try:
-            text = _ANSI.sub("", self._log_path.read_text(errors="replace"))
-        except OSError:
-            return None
-        for line in text.splitlines():
+        for line in self._log_text().splitlines():
             if " ERROR " in line or line.startswith("Error"):
                 return line.strip()
         return None
 
     def stop(self) -> None:
-        """Stop the server (SIGTERM, then SIGKILL after 10 s) and remove its private temp dir.
-        Idempotent."""
+        """Stop the server (SIGTERM, then SIGKILL after 10 s) and close its log. Idempotent."""
         self._finalizer()
+
+    def check_alive(self, what: str = "the rerun server") -> None:
+        """RsclvizError (with its log's error line) if the process exited or logged an error."""
+        if not self.running:
+            tail = self._failure() or self.log_tail()
+            raise RsclvizError(f"{what} exited at start (status {self.proc.returncode})"
+                               + (f": {tail}" if tail else ""))
+        failed = self._failure()
+        if failed:
+            raise RsclvizError(f"{what} failed to start: {failed}")
+
+    def release(self) -> None:
+        """Leave the process running on its own (a native viewer the user closes): it is no
+        longer stopped with this handle or at interpreter exit; its log is closed here."""
+        if self._finalizer.detach() is not None:
+            self._log.close()
 
     def wait(self) -> None:
         """Block until Ctrl-C or SIGTERM (then stop the server) or until the server exits by
@@ -257,7 +299,7 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def _shutdown(proc: subprocess.Popen, tmpdir: str, log) -> None:
+def _shutdown(proc: subprocess.Popen, log) -> None:
     try:
         if proc.poll() is None:
             proc.terminate()
@@ -268,7 +310,42 @@ def _shutdown(proc: subprocess.Popen, tmpdir: str, log) -> None:
                 proc.wait()
     finally:
         log.close()
-        shutil.rmtree(tmpdir, ignore_errors=True)
+
+
+def _read_log(log, limit: int, tail: bool) -> bytes:
+    """Bytes of the child's log file without moving the file offset it shares with the child
+    (os.pread; elsewhere seek and read, then back to the end where the child appends)."""
+    size = os.fstat(log.fileno()).st_size
+    start = max(size - limit, 0) if tail else 0
+    n = min(limit, size - start)
+    if hasattr(os, "pread"):
+        return os.pread(log.fileno(), n, start)
+    log.seek(start)
+    try:
+        return log.read(n)
+    finally:
+        log.seek(0, os.SEEK_END)
+
+
+def _popen_rerun(args: list[str], die_with_parent: bool) -> tuple[subprocess.Popen, object]:
+    """Start the bundled rerun CLI with `args`, its output in an unnamed temporary file (gone
+    with the last descriptor: nothing is left on disk whatever ends this process), in its own
+    session (a terminal's Ctrl-C reaches only us). `die_with_parent` (Linux): SIGTERM to it when
+    the thread that started it ends."""
+    exe = rerun_cli_path()
+    log = tempfile.TemporaryFile()
+    kwargs: dict = dict(stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    if sys.platform == "win32":
+        kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
+    else:
+        kwargs["start_new_session"] = True
+        if die_with_parent and sys.platform.startswith("linux"):
+            kwargs["preexec_fn"] = functools.partial(_die_with_parent, os.getpid(), _prctl())
+    try:
+        return subprocess.Popen([exe, *args], **kwargs), log
+    except OSError as e:
+        log.close()
+        raise RsclvizError(f"cannot start the rerun CLI {exe} ({e.strerror})") from None
 
 
 def start_server(grpc_port: int = 9876, web_port: int = 9090, bind: str = LOOPBACK,
@@ -277,27 +354,10 @@ def start_server(grpc_port: int = 9876, web_port: int = 9090, bind: str = LOOPBA
     `server_memory_limit`: what the proxy buffers for late viewers (then it drops the oldest
     temporal data; static data is kept)."""
     bind = check_serve(grpc_port, web_port, bind)
-    exe = rerun_cli_path()
-    tmpdir = tempfile.mkdtemp(prefix="rsclviz-serve-")  # private (0700): the server's log
-    log = open(Path(tmpdir) / "rerun.log", "wb")
-    cmd = [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port),
-           "--web-viewer-port", str(web_port), "--server-memory-limit", server_memory_limit]
-    kwargs: dict = dict(stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
-    if sys.platform == "win32":
-        kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
-    else:
-        # own session: a terminal's Ctrl-C reaches only us, and we stop the server
-        kwargs["start_new_session"] = True
-        if sys.platform.startswith("linux"):
-            parent = os.getpid()
-            kwargs["preexec_fn"] = lambda: _die_with_parent(parent)
-    try:
-        proc = subprocess.Popen(cmd, **kwargs)
-    except OSError as e:
-        log.close()
-        shutil.rmtree(tmpdir, ignore_errors=True)
-        raise RsclvizError(f"cannot start the rerun CLI {exe} ({e.strerror})") from None
-    server = RerunServer(proc, tmpdir, log, bind, grpc_port, web_port)
+    proc, log = _popen_rerun(["--serve-web", "--bind", bind, "--port", str(grpc_port),
+                              "--web-viewer-port", str(web_port), "--server-memory-limit",
+                              server_memory_limit], die_with_parent=True)
+    server = RerunServer(proc, log, bind, grpc_port, web_port)
     try:
         _wait_listening(server, timeout)
     except BaseException:
@@ -306,27 +366,70 @@ def start_server(grpc_port: int = 9876, web_port: int = 9090, bind: str = LOOPBA
     return server
 
 
-def _wait_listening(server: RerunServer, timeout: float) -> None:
-    ports = (server.grpc_port, server.web_port)
+def check_port(port: int, bind: str = LOOPBACK) -> None:
+    """`port` is a TCP port free on `bind` (one-line RsclvizError naming `port` otherwise)."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise RsclvizError(f"port: {port!r} is not a TCP port (1-65535)")
+    fam = socket.AF_INET6 if ipaddress.ip_address(bind).version == 6 else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((bind, port))
+            s.listen(1)
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise RsclvizError(f"port: {port} is in use on {bind} (another Rerun viewer?); "
+                                   "close it or pick another port") from None
+            raise RsclvizError(f"port: cannot listen on {_hostport(bind, port)} ({e.strerror})") from None
+
+
+def viewer_command(port: int, bind: str = LOOPBACK, memory_limit: str = "75%",
+                   server_memory_limit: str = "1GiB") -> list[str]:
+    """The rerun CLI arguments of a native viewer whose gRPC server listens on `bind`:`port`
+    only (the CLI's default bind is 0.0.0.0, which `RecordingStream.spawn` keeps), told that
+    a recording streams in at once (as `spawn` tells it)."""
+    return ["--bind", bind, "--port", str(port), "--memory-limit", memory_limit,
+            "--server-memory-limit", server_memory_limit, "--expect-data-soon"]
+
+
+def start_viewer(port: int = 9876, bind: str = LOOPBACK, timeout: float = 60.0,
+                 grace: float = 0.5) -> RerunServer:
+    """Start the native Rerun viewer (`viewer_command`) and return its handle once its gRPC
+    server listens on `bind` and it has not failed within `grace` seconds (no usable display:
+    it listens, then exits). The viewer is detached: `release()` the handle once the recording
+    is in, and it stays open after this process ends; `stop()` closes it."""
+    check_port(port, bind)
+    proc, log = _popen_rerun(viewer_command(port, bind), die_with_parent=False)
+    viewer = RerunServer(proc, log, bind, port, None)
+    try:
+        _wait_listening(viewer, timeout, what="the Rerun viewer")
+        deadline = time.monotonic() + grace
+        while time.monotonic() < deadline:
+            viewer.check_alive("the Rerun viewer")
+            time.sleep(0.05)
+    except BaseException:
+        viewer.stop()
+        raise
+    return viewer
+
+
+def _wait_listening(server: RerunServer, timeout: float, what: str = "the rerun server") -> None:
+    ports = server.ports
     deadline = time.monotonic() + timeout
     while True:
-        if not server.running:
-            raise RsclvizError(f"the rerun server exited at start (status {server.proc.returncode})"
-                               + (f": {server.log_tail()}" if server.log_tail() else ""))
-        failed = server._failure()
-        if failed:
-            raise RsclvizError(f"the rerun server failed to start: {failed}")
+        server.check_alive(what)
         held = listening_addresses(server.pid, ports)
-        if held is None:  # no /proc: both ports answering will do
+        if held is None:  # no /proc: every port answering will do
             probe = server.uri.split("//")[1].rsplit(":", 1)[0].strip("[]")
             if all(_answers(probe, p) for p in ports):
                 return
         elif all(server.bind in held.get(p, ()) for p in ports):
             return
         if time.monotonic() > deadline:
-            raise RsclvizError(f"the rerun server did not listen on {server.bind} ports "
-                               f"{server.grpc_port} and {server.web_port} within {timeout:.0f} s"
-                               + (f" (last log line: {server.log_tail()})" if server.log_tail() else ""))
+            tail = server.log_tail()
+            raise RsclvizError(f"{what} did not listen on {server.bind} port"
+                               f"{'s' if len(ports) > 1 else ''} {' and '.join(map(str, ports))} "
+                               f"within {timeout:.0f} s" + (f" (last log line: {tail})" if tail else ""))
         time.sleep(0.05)
 
 

@@ -627,13 +627,23 @@ def has_display() -> bool:
 
 
 def spawn_recording(data: ViewData, port: int = 9876) -> None:
-    """Open the native Rerun viewer and stream the recording to it (needs a display)."""
+    """Open the native Rerun viewer and stream the recording to it (needs a display). The
+    viewer's gRPC server listens on 127.0.0.1 only (`RecordingStream.spawn` leaves the CLI's
+    0.0.0.0 default: the whole recording to every interface), so it is started here with the
+    bundled CLI (`rsclviz.viz.serve.start_viewer`); it stays open after this returns."""
     if not has_display():
         raise RsclvizError("--spawn needs a display (DISPLAY/WAYLAND_DISPLAY are not set); "
                            "use --save FILE.rrd or --serve instead")
-    rec = _stream()
+    from rsclviz.viz.rerun_compat import connect_grpc
+    from rsclviz.viz.serve import start_viewer
+
+    viewer = start_viewer(port)
     try:
-        rec.spawn(port=port)
-    except Exception as e:
-        raise RsclvizError(f"--spawn: cannot start the Rerun viewer ({e})") from None
-    _send_all(rec, data)
+        rec = _stream()
+        connect_grpc(rec, viewer.uri)
+        _send_all(rec, data)
+        viewer.check_alive("the Rerun viewer")
+    except BaseException:
+        viewer.stop()
+        raise
+    viewer.release()
