@@ -25,9 +25,9 @@ with `--bind 127.0.0.1`, detached, and left open once the recording is in (`rele
 from __future__ import annotations
 
 import errno
+import functools
 import ipaddress
 import os
-import functools
 import re
 import signal
 import socket
