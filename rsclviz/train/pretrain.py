@@ -188,44 +188,49 @@ def _schedule(step: int, cfg: BackboneConfig) -> float:
     return cfg.lr * min(1.0, step / warm) * 0.5 * (1 + math.cos(math.pi * (step - 1) / cfg.steps))
 
 
-def _bar(progress: bool, label: str, total: int):
+def _optimize(params: list[nn.Parameter], cfg: BackboneConfig, loss_fn, label: str,
+              progress: bool) -> tuple[list[dict[str, Any]], float]:
+    """`cfg.steps` AdamW steps (weight decay 1e-4, `_schedule`) on `loss_fn()`; returns the
+    per-step log and the seconds it took."""
     from rsclviz.progress import make_progress
 
-    bar = make_progress(transient=False) if progress else _Null()
-    return bar, (lambda b: b.add_task(label, total=total, info="") if progress else None)
-
-
-def _pretrain_simclr(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int, progress: bool) -> dict[str, Any]:
-    model = Backbone(cfg)
-    head = nn.Sequential(nn.Linear(cfg.d, cfg.d), nn.GELU(), nn.Linear(cfg.d, cfg.proj_dim))
-    params = list(model.encoder.parameters()) + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-4)
-    frames = _load_frames(ds, cfg.cameras, frame_stride)
-    g = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
     log: list[dict[str, Any]] = []
-    bar, add = _bar(progress, "pretrain-backbone (SimCLR)", cfg.steps)
-    with bar:
-        task = add(bar)
+    with make_progress(transient=False) if progress else _Null() as bar:
+        task = bar.add_task(label, total=cfg.steps, info="") if progress else None
         for step in range(1, cfg.steps + 1):
             lr = _schedule(step, cfg)
             for grp in opt.param_groups:
                 grp["lr"] = lr
-            idx = torch.randint(0, frames.shape[0], (cfg.batch_size,), generator=g)
-            imgs = frames[idx]
-            v1 = simclr_augment(imgs, cfg.image_size, g)
-            v2 = simclr_augment(imgs, cfg.image_size, g)
-            f = model.encoder(torch.cat([v1, v2])).mean(dim=1)
-            p = head(f)
-            loss = nt_xent(p[: cfg.batch_size], p[cfg.batch_size:], cfg.temperature)
+            loss = loss_fn()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             log.append({"step": step, "loss": float(loss.detach()), "lr": lr,
                         "time_s": round(time.perf_counter() - t0, 3)})
             if progress:
-                bar.update(task, advance=1, info=f"loss {float(loss.detach()):.3f}")
-    return _finish(model, out, log, time.perf_counter() - t0, ds,
+                bar.update(task, advance=1, info=f"loss {float(loss.detach()):.4f}")
+    return log, time.perf_counter() - t0
+
+
+def _pretrain_simclr(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int, progress: bool) -> dict[str, Any]:
+    model = Backbone(cfg)
+    head = nn.Sequential(nn.Linear(cfg.d, cfg.d), nn.GELU(), nn.Linear(cfg.d, cfg.proj_dim))
+    params = list(model.encoder.parameters()) + list(head.parameters())
+    frames = _load_frames(ds, cfg.cameras, frame_stride)
+    g = torch.Generator().manual_seed(seed)
+
+    def loss_fn() -> torch.Tensor:
+        idx = torch.randint(0, frames.shape[0], (cfg.batch_size,), generator=g)
+        imgs = frames[idx]
+        v1 = simclr_augment(imgs, cfg.image_size, g)
+        v2 = simclr_augment(imgs, cfg.image_size, g)
+        p = head(model.encoder(torch.cat([v1, v2])).mean(dim=1))
+        return nt_xent(p[: cfg.batch_size], p[cfg.batch_size:], cfg.temperature)
+
+    log, elapsed = _optimize(params, cfg, loss_fn, "pretrain-backbone (SimCLR)", progress)
+    return _finish(model, out, log, elapsed, ds,
                    {"frames": int(frames.shape[0]), "frame_stride": frame_stride})
 
 
@@ -302,29 +307,16 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
 
     model = Backbone(cfg)
     head = grounding_head(cfg, v)
-    opt = torch.optim.AdamW(list(model.encoder.parameters()) + list(head.parameters()), lr=cfg.lr, weight_decay=1e-4)
     g = np.random.default_rng(seed)
     as_input = lambda idx: x[idx].float().div_(127.5).sub_(1.0)  # noqa: E731
-    t0 = time.perf_counter()
-    log: list[dict[str, Any]] = []
-    bar, add = _bar(progress, "pretrain-backbone (grounding)", cfg.steps)
-    with bar:
-        task = add(bar)
-        for step in range(1, cfg.steps + 1):
-            lr = _schedule(step, cfg)
-            for grp in opt.param_groups:
-                grp["lr"] = lr
-            idx = g.choice(tr, cfg.batch_size)
-            p = head(image_features(model, as_input(idx)))
-            loss = ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            log.append({"step": step, "loss": float(loss.detach()), "lr": lr,
-                        "time_s": round(time.perf_counter() - t0, 3)})
-            if progress:
-                bar.update(task, advance=1, info=f"loss {float(loss.detach()):.4f}")
-    elapsed = time.perf_counter() - t0
+
+    def loss_fn() -> torch.Tensor:
+        idx = g.choice(tr, cfg.batch_size)
+        p = head(image_features(model, as_input(idx)))
+        return ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
+
+    params = list(model.encoder.parameters()) + list(head.parameters())
+    log, elapsed = _optimize(params, cfg, loss_fn, "pretrain-backbone (grounding)", progress)
     errors = {}
     if val.any():  # the head on held-out scenes: RMSE per object (cm), and predicting the mean
         vi = np.flatnonzero(val)
