@@ -150,6 +150,9 @@ def test_config_toml_and_errors(tmp_path):
         TrainConfig.from_toml(p)
     with pytest.raises(RsclvizError, match="augmentation"):
         TrainConfig.for_size("tiny", augmentation="mixup")
+    saved = TrainConfig.for_size("tiny").to_json()
+    assert "extra" not in saved and TrainConfig.from_dict(saved) == TrainConfig.for_size("tiny")
+    assert TrainConfig.from_dict(saved | {"extra": {}}) == TrainConfig.for_size("tiny")  # older runs' config.json
 
 
 def test_hf_siglip_backbone_from_local_dir(tmp_path):

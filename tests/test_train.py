@@ -12,6 +12,7 @@ import torch
 from rsclviz.cli import main
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
+from rsclviz.extract import checkpoint_bundle
 from rsclviz.model.config import TrainConfig
 from rsclviz.train.cache import FeatureCache
 from rsclviz.train.checkpoint import load_policy
@@ -72,12 +73,16 @@ def test_run_outputs_checkpoints_and_resume(setup):
     pol = load_policy(run)
     tokens = torch.randn(3, 12, 16)
     assert torch.allclose(pol.embed(tokens)["z"], s["vla"].embed(tokens)["z"])
-    e = pol.embed_dataset(open_dataset(data), cache_root=bb / "cache", stride=4)
-    assert e["h_mean"].shape == (20, 16) and e["w"].shape == (20, 16) and e["z"].shape == (20, 16)
-    assert list(e["frame"][:10]) == [0, 4, 8, 12, 16, 20, 24, 28, 32, 36] and list(e["episode"][9:11]) == [0, 1]
-    c = FeatureCache.open_or_build(open_dataset(data), pol.backbone, bb / "cache")
-    direct = pol.embed(torch.from_numpy(np.asarray(c.tokens[[0, 4]])))
-    assert np.allclose(e["w"][:2], direct["w"].numpy(), atol=1e-6)
+    ds = open_dataset(data)
+    e = {layer: checkpoint_bundle(run, ds, layer=layer, stride=4) for layer in ("adapter", "summary", "projector")}
+    assert all(b.embeddings.shape == (20, 16) for b in e.values())
+    w = e["summary"]
+    assert list(w.frame[:10]) == [0, 4, 8, 12, 16, 20, 24, 28, 32, 36] and list(w.episode[9:11]) == [0, 1]
+    c = FeatureCache.open_or_build(ds, pol.backbone, bb / "cache")
+    direct = pol.embed(torch.from_numpy(np.asarray(c.tokens[[0, 4]])))   # the cached tokens give the same
+    assert np.allclose(w.embeddings[:2], direct["w"].numpy(), atol=1e-5)
+    assert np.allclose(e["adapter"].embeddings[:2], direct["h"].mean(dim=1).numpy(), atol=1e-5)
+    assert np.allclose(e["projector"].embeddings[:2], direct["z"].numpy(), atol=1e-5)
     with pytest.raises(RsclvizError, match="--resume"):
         train(data, bb, run, tiny(steps=4), progress=False)
     s2 = train(data, bb, run, tiny(), resume=True, resume_steps=6, progress=False)

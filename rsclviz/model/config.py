@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 from rsclviz.errors import RsclvizError
@@ -90,7 +90,6 @@ class TrainConfig:
     log_every: int = 1
     ckpt_every: int = 100
     keep_checkpoints: int = 2
-    extra: dict[str, Any] = field(default_factory=dict)  # free-form provenance, not used
 
     # ------------------------------------------------------------------------------------------
     @classmethod
@@ -109,6 +108,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "config") -> "TrainConfig":
         known = {f.name for f in fields(cls)}
+        d = {k: v for k, v in d.items() if k != "extra"}  # an unused field runs before 2026-12-15 saved
         unknown = sorted(set(d) - known)
         if unknown:
             raise RsclvizError(f"{where}: unknown config key(s) {', '.join(unknown)}")

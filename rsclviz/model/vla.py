@@ -42,10 +42,6 @@ class VLA(nn.Module):
         self.dit = ActionDecoder(cfg, d_cond, self.state_dim, self.action_dim)
 
     # -- representations ------------------------------------------------------------------------
-    def condition(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Backbone tokens [B, N, d] -> (h [B, N, d], w [B, d])."""
-        return self.adapter(tokens)
-
     def embed(self, tokens: torch.Tensor) -> dict[str, torch.Tensor]:
         """{"h": adapter output [B, N, d], "w": summary token [B, d], "z": projector [B, p]}."""
         h, w = self.adapter(tokens)

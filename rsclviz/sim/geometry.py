@@ -1,7 +1,7 @@
 """Small rotation and trajectory helpers (numpy, float64).
 
 Conventions: rotation matrices R are [3, 3] with the body axes as columns (world_from_body);
-quaternions are MuJoCo's (w, x, y, z); axis-angle vectors are [3] (unit axis * angle, rad).
+axis-angle vectors are [3] (unit axis * angle, rad).
 """
 
 from __future__ import annotations
@@ -54,25 +54,6 @@ def rot_z(angle: float) -> np.ndarray:
     """Rotation [3, 3] about the world z axis."""
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def quat_from_rot(R: np.ndarray) -> np.ndarray:
-    """Quaternion [4] (w, x, y, z), w >= 0."""
-    tr = np.trace(R)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
-        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
-    elif R[1, 1] > R[2, 2]:
-        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
-        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
-    else:
-        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
-        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
-    q = q / np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
 
 
 def slerp_rot(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:

@@ -333,34 +333,6 @@ class Policy:
             return self.vla.predict(tokens, state, noise=noise)
         return self.vla.predict(tokens, state, torch.Generator().manual_seed(seed))
 
-    @torch.no_grad()
-    def embed_dataset(self, ds, cache_root: str | os.PathLike | None = None, stride: int = 1,
-                      batch: int = 256) -> dict[str, Any]:
-        """Embeddings of every `stride`-th frame of each episode of an opened dataset, through the
-        feature cache (built under `cache_root` if needed; default RUN/backbone/cache or the
-        backbone's own directory). Returns numpy arrays: "h_mean" [M, d] (adapter output h
-        averaged over its N tokens), "w" [M, d] (summary token), "z" [M, p] (projector), "state"
-        [M, S] (raw), "episode" [M], "frame" [M]."""
-        import numpy as np
-
-        from rsclviz.train.cache import FeatureCache
-        from rsclviz.train.data import TrainData
-
-        root = Path(cache_root) if cache_root is not None else Path(self.info.get("_backbone_dir", ".")) / "cache"
-        cache = FeatureCache.open_or_build(ds, self.backbone, root)
-        data = TrainData.from_cache(ds, cache, self.config.horizon)
-        rows = np.flatnonzero(data.frame % stride == 0)
-        out: dict[str, list] = {"h_mean": [], "w": [], "z": []}
-        for s in range(0, len(rows), batch):
-            e = self.vla.embed(data.tokens_fn(rows[s:s + batch]))
-            out["h_mean"].append(e["h"].mean(dim=1).numpy())
-            out["w"].append(e["w"].numpy())
-            out["z"].append(e["z"].numpy())
-        res: dict[str, Any] = {k: np.concatenate(v) for k, v in out.items()}
-        res.update(state=data.states[rows], episode=data.episode[rows], frame=data.frame[rows],
-                   cache=cache.status)
-        return res
-
 
 def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = None) -> Policy:
     """Load RUN (its top-level model.safetensors) or a RUN/checkpoints/step-N directory.
@@ -390,7 +362,6 @@ def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = No
         local = run / "backbone"
         backbone = local if local.is_dir() else info["backbone"]["path"]
     bb = load_backbone(backbone, cameras=info["backbone"].get("cameras"))
-    info["_backbone_dir"] = os.fspath(backbone)
     if bb.fingerprint != info["backbone"]["fingerprint"]:
         raise RsclvizError(f"{backbone}: backbone weights differ from the ones this run was trained with")
     return Policy(vla, bb, cfg, info)

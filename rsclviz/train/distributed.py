@@ -67,8 +67,3 @@ def all_reduce_sum(x: torch.Tensor, info: DistInfo) -> torch.Tensor:
 def barrier(info: DistInfo) -> None:
     if info.enabled:
         tdist.barrier()
-
-
-def shutdown(info: DistInfo) -> None:
-    if info.enabled and tdist.is_initialized():
-        tdist.destroy_process_group()
