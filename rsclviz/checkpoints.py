@@ -40,7 +40,8 @@ def checkpoint_kind(path: str | os.PathLike) -> str | None:
 
     A directory that is neither raises RsclvizError naming what it looks like and what to do."""
     from rsclviz.lerobot_policy import find_lerobot_checkpoint
-    from rsclviz.train.checkpoint import FORMAT, refuse_pickle
+    from rsclviz.io import refuse_pickle
+    from rsclviz.train.checkpoint import FORMAT
 
     p = Path(path)
     refuse_pickle(p)

@@ -29,6 +29,7 @@ import numpy as np
 
 from rsclviz.bundle import Bundle
 from rsclviz.errors import RsclvizError
+from rsclviz.io import file_sha256
 
 REFERENCES = ("proprio", "pixels")
 LAYERS = ("adapter", "backbone", "summary", "projector")
@@ -306,7 +307,6 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     Returns a bundle with embeddings [N, d] (see module doc for layer/pool), states, episode,
     frame, scene, task, group and provenance (checkpoint hash, layer, pooling, dataset, stride).
     """
-    import hashlib
     from pathlib import Path
 
     import torch
@@ -345,7 +345,7 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
             acc.add(i, rows, ep, torch.cat(chunks).float().numpy())
     run_dir = Path(run)
     weights = run_dir / "model.safetensors" if run_dir.is_dir() else run_dir
-    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16] if weights.is_file() else None
+    digest = file_sha256(weights)[:16] if weights.is_file() else None
     rscl = bool(getattr(policy.config, "rscl", False))
     name = f"{run_dir.name}: {layer}" if layer != "adapter" else run_dir.name
     return acc.bundle({"name": name, "source": "checkpoint", "checkpoint": os.fspath(run),

@@ -1,5 +1,8 @@
-"""Atomic file output: every output is written to a temporary sibling and renamed when complete,
-so a crash or a bad input never leaves a half-written file behind."""
+"""File helpers shared by every module that reads or writes files.
+
+Atomic output: every output (file or directory) is written to a temporary sibling and renamed
+when complete, so a crash or a bad input never leaves a half-written output behind. Also: plain
+array files without pickles, file digests, and weights as safetensors (never pickles)."""
 
 from __future__ import annotations
 
@@ -7,12 +10,16 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import socket
 import stat
+import struct
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
+
+from rsclviz.errors import RsclvizError
 
 
 def umask_mode(directory: bool = False) -> int:
@@ -479,6 +486,25 @@ def one_line(e: BaseException | str) -> str:
     return " ".join(str(e).split())
 
 
+def read_json(path: str | os.PathLike, expect: type | None = None) -> Any:
+    """A JSON file (optionally of type `expect`); any problem is one RsclvizError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise RsclvizError(f"{path}: missing" if not path.exists() else f"{path}: not a regular file")
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RsclvizError(f"{path}: invalid JSON ({one_line(e)})") from None
+    except RecursionError:
+        raise RsclvizError(f"{path}: invalid JSON (nested too deeply)") from None
+    if expect is not None and not isinstance(obj, expect):
+        raise RsclvizError(f"{path}: expected a JSON {'object' if expect is dict else expect.__name__}, "
+                           f"got {type(obj).__name__}")
+    return obj
+
+
 def write_text(path: str | os.PathLike, text: str) -> None:
     """Atomically write a text file."""
     with atomic_path(path) as tmp:
@@ -488,3 +514,140 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 def write_json(path: str | os.PathLike, obj: Any) -> None:
     """Atomically write `obj` as indented JSON (NaN written as null-safe strings is the caller's job)."""
     write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
+
+
+@contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield an empty temporary directory next to `path`; on success it becomes `path`.
+
+    The directory gets the usual permissions (mkdtemp's are 0700) and a `make_temp_dir` name
+    (stale ones of killed writers go first). An existing `path` is moved aside and removed only
+    once the new directory is in place; on any exception the temporary directory is removed and
+    `path` is left as it was."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = make_temp_dir(path.parent, path.name)
+    try:
+        os.chmod(tmp, umask_mode(directory=True))
+        yield tmp
+        if not path.exists():
+            os.replace(tmp, path)
+        else:
+            old = make_temp_dir(path.parent, path.name, suffix=".old")
+            os.replace(path, old / path.name)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def update_hash(h: "hashlib._Hash", path: str | os.PathLike) -> None:
+    """Feed a file's bytes to the running hash `h` (digests over several files)."""
+    with open(path, "rb") as f:
+        hashlib.file_digest(f, lambda: h)
+
+
+# -- weights: safetensors only, never pickles ------------------------------------------------
+
+PICKLE_SUFFIXES = (".pt", ".pth", ".pkl", ".pickle", ".ckpt", ".bin", ".joblib")
+
+
+def refuse_pickle(path: str | os.PathLike) -> None:
+    """Raise RsclvizError for pickle-based files (or directories holding only such weights)."""
+    p = Path(path)
+    if p.suffix.lower() in PICKLE_SUFFIXES:
+        raise RsclvizError(f"{p}: refusing to load a pickle-based file ({p.suffix}); rsclviz only "
+                           "loads safetensors + JSON (convert it with safetensors.torch.save_file)")
+    if p.is_dir():
+        files = [q for q in p.iterdir() if q.is_file()]
+        if any(q.suffix.lower() in PICKLE_SUFFIXES for q in files) and \
+                not any(q.suffix == ".safetensors" for q in files):
+            bad = next(q for q in files if q.suffix.lower() in PICKLE_SUFFIXES)
+            raise RsclvizError(f"{bad}: refusing to load a pickle-based file ({bad.suffix}); "
+                               "rsclviz only loads safetensors + JSON")
+
+
+def save_tensors(tensors: dict, path: str | os.PathLike) -> None:
+    """Write torch tensors to a safetensors file (copies: shared or strided storage is fine)."""
+    # safetensors.torch imports torch: lazy, so that the bundle / report / dataset code that
+    # uses this module starts without it
+    from safetensors.torch import save_file
+
+    save_file({k: v.detach().contiguous().clone() for k, v in tensors.items()}, os.fspath(path))
+
+
+def load_tensors(path: str | os.PathLike) -> dict:
+    """The tensors of a safetensors file; a pickle, a missing, corrupt (`check_safetensors`) or
+    unreadable file raises RsclvizError."""
+    from safetensors.torch import load_file  # lazy: see save_tensors
+
+    path = Path(path)
+    refuse_pickle(path)
+    if not path.is_file():
+        raise RsclvizError(f"{path}: missing")
+    check_safetensors(path)
+    try:
+        return load_file(os.fspath(path))
+    except Exception as e:  # noqa: BLE001 - safetensors raises several types for bad files
+        raise RsclvizError(f"{path}: not a readable safetensors file ({one_line(e)})") from None
+
+
+def check_safetensors(path: Path) -> None:
+    """Refuse a .safetensors file whose header is not what the format allows, before the
+    library reads it: an 8-byte little-endian header size within the file and at most
+    MAX_SAFETENSORS_HEADER, a JSON object header, and every tensor's byte range inside the file
+    and consistent with its dtype and shape. Raises RsclvizError naming the file."""
+    size = path.stat().st_size
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8:
+                raise RsclvizError(f"{path}: not a safetensors file ({size} bytes, shorter than its "
+                                   "8-byte header size)")
+            (n,) = struct.unpack("<Q", head)
+            if n > MAX_SAFETENSORS_HEADER:
+                raise RsclvizError(f"{path}: corrupt safetensors header: declares {n} header bytes, "
+                                   f"more than the limit of {MAX_SAFETENSORS_HEADER}")
+            if 8 + n > size:
+                raise RsclvizError(f"{path}: truncated safetensors file: the header declares {n} "
+                                   f"bytes but the file has {size - 8} after the size field")
+            raw = f.read(n)
+    except OSError as e:
+        raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)})") from None
+    try:
+        header = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise RsclvizError(f"{path}: corrupt safetensors header (not JSON: {one_line(e)})") from None
+    if not isinstance(header, dict):
+        raise RsclvizError(f"{path}: corrupt safetensors header (not a JSON object)")
+    data = size - 8 - n
+    for name, t in header.items():
+        if name == "__metadata__":
+            continue
+        try:
+            dtype, shape, (lo, hi) = t["dtype"], list(t["shape"]), t["data_offsets"]
+            count = 1
+            for d in shape:
+                if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+                    raise ValueError
+                count *= d
+            lo, hi = int(lo), int(hi)
+        except (TypeError, KeyError, ValueError):
+            raise RsclvizError(f"{path}: corrupt safetensors header (tensor {name!r} has no valid "
+                               "dtype, shape and data_offsets)") from None
+        width = _ST_BYTES.get(dtype)
+        if not 0 <= lo <= hi <= data or (width is not None and (hi - lo) != count * width):
+            raise RsclvizError(f"{path}: truncated or corrupt: tensor {name!r} {dtype} {shape} "
+                               f"declares bytes {lo}..{hi} of the {data} data bytes the file holds")
+
+
+MAX_SAFETENSORS_HEADER = 100 << 20  # the safetensors library's own limit (100 MB)
+_ST_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1,
+             "U64": 8, "U32": 4, "U16": 2, "U8": 1, "BOOL": 1}

@@ -29,7 +29,6 @@ VLM's per-layer keys and values) and their processors need hub tokenizers: give 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -39,6 +38,7 @@ from typing import Iterable
 import numpy as np
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import file_sha256
 
 PRETRAINED_SUBDIR = Path("checkpoints") / "last" / "pretrained_model"
 STATE_KEY = "observation.state"
@@ -361,7 +361,7 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
             raise RsclvizError(f"{lp.path}: running the {lp.type} policy on episode {i} failed: "
                                f"{type(e).__name__}: {msg}") from None
         acc.add(i, rows, ep, _pool(x, pool).float().numpy())  # states: raw, not normalized
-    digest = hashlib.sha256((lp.path / "model.safetensors").read_bytes()).hexdigest()[:16]
+    digest = file_sha256(lp.path / "model.safetensors")[:16]
     return acc.bundle({"name": display_name(path, lp.path), "source": "lerobot",
                        "checkpoint": os.fspath(lp.path), "checkpoint_sha256": digest,
                        "policy_type": lp.type, "lerobot_version": lp.version, "layer": layer,

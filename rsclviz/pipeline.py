@@ -23,7 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import write_json
+from rsclviz.io import file_sha256, write_json
 
 PRESETS = ("quick", "paper")
 
@@ -110,13 +110,7 @@ def _digest(obj: Any) -> str:
 
 def _file_digest(path: Path) -> str | None:
     """sha256 of a file (None when absent): ties a stage to the exact weights it read."""
-    if not path.is_file():
-        return None
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+    return file_sha256(path)[:16] if path.is_file() else None
 
 
 @dataclass

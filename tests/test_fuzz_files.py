@@ -688,7 +688,7 @@ def test_a_file_that_is_not_a_checkpoint_is_named_not_its_directory(fx):
 
 
 def test_safetensors_header_sizes_are_checked(fx):
-    from rsclviz.train.checkpoint import check_safetensors
+    from rsclviz.io import check_safetensors
 
     w = fresh(fx, "reg-st")
     good = (fx["run"] / "model.safetensors").read_bytes()

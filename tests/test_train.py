@@ -4,6 +4,7 @@ ablation flags, CLI, Hugging Face backbone."""
 from __future__ import annotations
 
 import json
+import stat
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from rsclviz.cli import main
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
 from rsclviz.extract import checkpoint_bundle
+from rsclviz.io import umask_mode
 from rsclviz.model.config import TrainConfig
 from rsclviz.train.cache import FeatureCache
 from rsclviz.train.checkpoint import load_policy
@@ -69,6 +71,9 @@ def test_run_outputs_checkpoints_and_resume(setup):
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.json", "step-00000002",
                                                                        "step-00000004"]
     assert not [p for p in run.rglob("*") if ".tmp" in p.name]
+    # regression: mkdtemp made the step directories 0700 and the rename kept that mode
+    private = [p for p in run.rglob("*") if p.is_dir() and stat.S_IMODE(p.stat().st_mode) != umask_mode(True)]
+    assert private == [], private
     assert (run / "backbone" / "backbone.safetensors").is_file()
     pol = load_policy(run)
     tokens = torch.randn(3, 12, 16)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -56,9 +55,9 @@ from rsclviz.datasets.layout import (
     numeric_spec,
 )
 from rsclviz.datasets.modality import check_modality, default_modality
-from rsclviz.io import make_temp_dir, umask_mode
 from rsclviz.datasets.stats import ImageAccumulator, NumericAccumulator, to_json
 from rsclviz.errors import RsclvizError
+from rsclviz.io import atomic_dir
 
 RSCLVIZ_META_FORMAT = 1
 
@@ -90,10 +89,7 @@ def write_dataset(root: str | os.PathLike, episodes: Iterable[Episode], *, fps: 
         raise RsclvizError(f"{root}: fps must be a positive integer, got {fps!r}")
     if root.is_file() or (root.is_dir() and any(root.iterdir()) and not overwrite):
         raise RsclvizError(f"{root}: already exists (pass overwrite=True to replace it)")
-    root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = make_temp_dir(root.parent, root.name)  # stale ones of killed writers go first
-    os.chmod(tmp, umask_mode(directory=True))  # mkdtemp makes it private (0700)
-    try:
+    with atomic_dir(root) as tmp:
         writer = _Writer(tmp, root, fps=fps, feature_names=feature_names,
                          data_files_size_in_mb=data_files_size_in_mb)
         items: Iterable[Episode] = episodes
@@ -106,21 +102,6 @@ def write_dataset(root: str | os.PathLike, episodes: Iterable[Episode], *, fps: 
         for ep in items:
             writer.add(ep)
         writer.finish(robot_type=robot_type, dataset_meta=dataset_meta, modality=modality)
-        _replace_dir(tmp, root)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def _replace_dir(src: Path, dst: Path) -> None:
-    """Rename the finished directory `src` to `dst`, replacing any old `dst` only at the end."""
-    if not dst.exists():
-        os.replace(src, dst)
-        return
-    old = make_temp_dir(dst.parent, dst.name, suffix=".old")
-    os.replace(dst, old / dst.name)
-    os.replace(src, dst)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 class _Writer:

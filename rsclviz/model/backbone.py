@@ -243,14 +243,14 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
     `cameras` sets the view order for an HF backbone (a native one stores its own)."""
     from safetensors.torch import load_file
 
-    from rsclviz.train.checkpoint import _read_json, check_safetensors, refuse_pickle
+    from rsclviz.io import check_safetensors, read_json, refuse_pickle
 
     p = Path(path)
     refuse_pickle(p)
     if not p.is_dir():
         raise RsclvizError(f"{p}: no such backbone directory")
     if (p / META).is_file():
-        meta = _read_json(p / META, dict)
+        meta = read_json(p / META, dict)
         if meta.get("kind") == "hf":
             from rsclviz.model.hf_backbone import HFBackbone
             return HFBackbone.from_meta(p, meta)
@@ -273,7 +273,7 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
             raise RsclvizError(f"{wpath}: cannot load backbone weights ({one_line(e)})") from None
         model.fingerprint = sha
         return freeze(model)
-    if (p / "config.json").is_file() and "model_type" in _read_json(p / "config.json", dict):
+    if (p / "config.json").is_file() and "model_type" in read_json(p / "config.json", dict):
         from rsclviz.model.hf_backbone import HFBackbone
         return HFBackbone.load(p, cameras=cameras or [])
     raise RsclvizError(f"{p}: not a backbone (no {META}; not a Hugging Face model directory)")

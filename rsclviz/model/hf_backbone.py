@@ -25,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import one_line
+from rsclviz.io import one_line, refuse_pickle, update_hash
 from rsclviz.model.backbone import BackboneOutput, freeze, sinusoid, word_ids
 
 
@@ -58,7 +58,8 @@ class HFBackbone(nn.Module):
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
         h = hashlib.sha256()
         for f in sorted(path.glob("*.safetensors")) + [path / "config.json"]:
-            h.update(f.name.encode() + b"\0" + f.read_bytes())
+            h.update(f.name.encode() + b"\0")
+            update_hash(h, f)
         h.update(json.dumps([text_tokens, vocab_buckets, self.grid, seed]).encode())
         self.fingerprint = h.hexdigest()
 
@@ -69,8 +70,6 @@ class HFBackbone(nn.Module):
         except ImportError:
             raise RsclvizError(f"{path}: a Hugging Face backbone needs `transformers` "
                                "(pip install transformers)") from None
-        from rsclviz.train.checkpoint import refuse_pickle
-
         path = Path(path)
         refuse_pickle(path)
         if not any(path.glob("*.safetensors")):

@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,18 +25,10 @@ import numpy as np
 import torch
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import make_temp_dir, one_line
+from rsclviz.io import atomic_dir, file_sha256, one_line, update_hash
 
 FORMAT = 1
 TOKENS, ROWS, META = "tokens.npy", "rows.npy", "meta.json"
-
-
-def _sha_file(path: Path, h: "hashlib._Hash | None" = None) -> str:
-    hh = h or hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            hh.update(chunk)
-    return hh.hexdigest()
 
 
 def dataset_fingerprint(root: str | os.PathLike) -> str:
@@ -48,9 +39,7 @@ def dataset_fingerprint(root: str | os.PathLike) -> str:
         rel = p.relative_to(root)
         if p.is_file() and not any(part.startswith(".") for part in rel.parts):
             h.update(str(rel).encode() + b"\0")
-            with open(p, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 22), b""):
-                    h.update(chunk)
+            update_hash(h, p)
     return h.hexdigest()
 
 
@@ -112,7 +101,7 @@ class FeatureCache:
                 return f"{name} unreadable ({one_line(e)})"
             if list(arr.shape) != want:
                 return f"{name} has shape {list(arr.shape)}, expected {want}"
-            if _sha_file(p) != sha:
+            if file_sha256(p) != sha:
                 return f"{name} checksum mismatch (corrupt)"
         return None
 
@@ -135,44 +124,35 @@ class FeatureCache:
         n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
         n_tok = backbone.num_tokens(len(cams))
         made = [q for q in (path.parent, *path.parent.parents) if not q.exists()]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = make_temp_dir(path.parent, path.name)
         try:
-            tokens = np.lib.format.open_memmap(tmp / TOKENS, mode="w+", dtype=np.float32,
-                                               shape=(n_frames, n_tok, backbone.d))
-            rows = np.zeros((n_frames, 2), dtype=np.int64)
-            at = 0
-            slices: Any = None
-            for i in track(ds.episode_indices, "feature cache", enabled=progress):
-                ep = ds.load_episode(i, images=True, cameras=cams)
-                imgs = np.stack([ep.images[c] for c in cams], axis=1)     # [T, V, H, W, 3]
-                for s in range(0, ep.length, batch):
-                    out = backbone.encode(torch.from_numpy(imgs[s:s + batch]),
-                                          [ep.task] * len(imgs[s:s + batch]))
-                    k = out.tokens.shape[0]
-                    tokens[at:at + k] = out.tokens.numpy()
-                    rows[at:at + k, 0] = i
-                    rows[at:at + k, 1] = np.arange(s, s + k)
-                    at += k
-                    slices = (out.view_slices, out.text_slice)
-            tokens.flush()
-            del tokens
-            np.save(tmp / ROWS, rows)
-            meta = {"format": FORMAT, "key": key, "dataset": os.fspath(ds.root),
-                    "backbone_fingerprint": backbone.fingerprint, "cameras": cams,
-                    "shapes": {TOKENS: [n_frames, n_tok, backbone.d], ROWS: [n_frames, 2]},
-                    "sha256": {TOKENS: _sha_file(tmp / TOKENS), ROWS: _sha_file(tmp / ROWS)},
-                    "view_slices": [list(s) for s in slices[0]], "text_slice": list(slices[1])}
-            (tmp / META).write_text(json.dumps(meta, indent=2) + "\n")
-            old = None
-            if path.exists():
-                old = path.with_name(f".{path.name}.old-{os.getpid()}")
-                os.replace(path, old)
-            os.replace(tmp, path)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
+            with atomic_dir(path) as tmp:
+                tokens = np.lib.format.open_memmap(tmp / TOKENS, mode="w+", dtype=np.float32,
+                                                   shape=(n_frames, n_tok, backbone.d))
+                rows = np.zeros((n_frames, 2), dtype=np.int64)
+                at = 0
+                slices: Any = None
+                for i in track(ds.episode_indices, "feature cache", enabled=progress):
+                    ep = ds.load_episode(i, images=True, cameras=cams)
+                    imgs = np.stack([ep.images[c] for c in cams], axis=1)     # [T, V, H, W, 3]
+                    for s in range(0, ep.length, batch):
+                        out = backbone.encode(torch.from_numpy(imgs[s:s + batch]),
+                                              [ep.task] * len(imgs[s:s + batch]))
+                        k = out.tokens.shape[0]
+                        tokens[at:at + k] = out.tokens.numpy()
+                        rows[at:at + k, 0] = i
+                        rows[at:at + k, 1] = np.arange(s, s + k)
+                        at += k
+                        slices = (out.view_slices, out.text_slice)
+                tokens.flush()
+                del tokens
+                np.save(tmp / ROWS, rows)
+                meta = {"format": FORMAT, "key": key, "dataset": os.fspath(ds.root),
+                        "backbone_fingerprint": backbone.fingerprint, "cameras": cams,
+                        "shapes": {TOKENS: [n_frames, n_tok, backbone.d], ROWS: [n_frames, 2]},
+                        "sha256": {TOKENS: file_sha256(tmp / TOKENS), ROWS: file_sha256(tmp / ROWS)},
+                        "view_slices": [list(s) for s in slices[0]], "text_slice": list(slices[1])}
+                (tmp / META).write_text(json.dumps(meta, indent=2) + "\n")
         except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
             for q in made:  # the cache root folders this build created (a damaged frame
                 try:        # found while encoding leaves nothing behind)
                     q.rmdir()

@@ -27,118 +27,12 @@ from typing import Any
 import torch
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import one_line
+from rsclviz.io import (atomic_dir, atomic_path, load_tensors, one_line, read_json, refuse_pickle,
+                        save_tensors, write_json)
 
-PICKLE_SUFFIXES = (".pt", ".pth", ".pkl", ".pickle", ".ckpt", ".bin", ".joblib")
 FORMAT = 1
 MODEL, CONFIG, OPTIM, OPTIM_META, TRAINER = ("model.safetensors", "config.json", "optimizer.safetensors",
                                              "optimizer.json", "trainer_state.json")
-
-
-def refuse_pickle(path: str | os.PathLike) -> None:
-    """Raise RsclvizError for pickle-based files (or directories holding only such weights)."""
-    p = Path(path)
-    if p.suffix.lower() in PICKLE_SUFFIXES:
-        raise RsclvizError(f"{p}: refusing to load a pickle-based file ({p.suffix}); rsclviz only "
-                           "loads safetensors + JSON (convert it with safetensors.torch.save_file)")
-    if p.is_dir():
-        files = [q for q in p.iterdir() if q.is_file()]
-        if any(q.suffix.lower() in PICKLE_SUFFIXES for q in files) and \
-                not any(q.suffix == ".safetensors" for q in files):
-            bad = next(q for q in files if q.suffix.lower() in PICKLE_SUFFIXES)
-            raise RsclvizError(f"{bad}: refusing to load a pickle-based file ({bad.suffix}); "
-                               "rsclviz only loads safetensors + JSON")
-
-
-def _save_tensors(tensors: dict[str, torch.Tensor], path: Path) -> None:
-    from safetensors.torch import save_file
-    save_file({k: v.detach().contiguous().clone() for k, v in tensors.items()}, str(path))
-
-
-def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
-    from safetensors.torch import load_file
-    refuse_pickle(path)
-    if not path.is_file():
-        raise RsclvizError(f"{path}: missing")
-    check_safetensors(path)
-    try:
-        return load_file(str(path))
-    except Exception as e:  # noqa: BLE001 - safetensors raises several types for bad files
-        raise RsclvizError(f"{path}: not a readable safetensors file ({one_line(e)})") from None
-
-
-def check_safetensors(path: Path) -> None:
-    """Refuse a .safetensors file whose header is not what the format allows, before the
-    library reads it: an 8-byte little-endian header size within the file and at most
-    MAX_SAFETENSORS_HEADER, a JSON object header, and every tensor's byte range inside the file
-    and consistent with its dtype and shape. Raises RsclvizError naming the file."""
-    import struct
-
-    size = path.stat().st_size
-    try:
-        with open(path, "rb") as f:
-            head = f.read(8)
-            if len(head) < 8:
-                raise RsclvizError(f"{path}: not a safetensors file ({size} bytes, shorter than its "
-                                   "8-byte header size)")
-            (n,) = struct.unpack("<Q", head)
-            if n > MAX_SAFETENSORS_HEADER:
-                raise RsclvizError(f"{path}: corrupt safetensors header: declares {n} header bytes, "
-                                   f"more than the limit of {MAX_SAFETENSORS_HEADER}")
-            if 8 + n > size:
-                raise RsclvizError(f"{path}: truncated safetensors file: the header declares {n} "
-                                   f"bytes but the file has {size - 8} after the size field")
-            raw = f.read(n)
-    except OSError as e:
-        raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)})") from None
-    try:
-        header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise RsclvizError(f"{path}: corrupt safetensors header (not JSON: {one_line(e)})") from None
-    if not isinstance(header, dict):
-        raise RsclvizError(f"{path}: corrupt safetensors header (not a JSON object)")
-    data = size - 8 - n
-    for name, t in header.items():
-        if name == "__metadata__":
-            continue
-        try:
-            dtype, shape, (lo, hi) = t["dtype"], list(t["shape"]), t["data_offsets"]
-            count = 1
-            for d in shape:
-                if isinstance(d, bool) or not isinstance(d, int) or d < 0:
-                    raise ValueError
-                count *= d
-            lo, hi = int(lo), int(hi)
-        except (TypeError, KeyError, ValueError):
-            raise RsclvizError(f"{path}: corrupt safetensors header (tensor {name!r} has no valid "
-                               "dtype, shape and data_offsets)") from None
-        width = _ST_BYTES.get(dtype)
-        if not 0 <= lo <= hi <= data or (width is not None and (hi - lo) != count * width):
-            raise RsclvizError(f"{path}: truncated or corrupt: tensor {name!r} {dtype} {shape} "
-                               f"declares bytes {lo}..{hi} of the {data} data bytes the file holds")
-
-
-MAX_SAFETENSORS_HEADER = 100 << 20  # the safetensors library's own limit (100 MB)
-_ST_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1,
-             "U64": 8, "U32": 4, "U16": 2, "U8": 1, "BOOL": 1}
-
-
-def _read_json(path: Path, expect: type | None = None) -> Any:
-    """A JSON file (optionally of type `expect`); any problem is one RsclvizError naming it."""
-    if not path.is_file():
-        raise RsclvizError(f"{path}: missing" if not path.exists() else f"{path}: not a regular file")
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise RsclvizError(f"{path}: cannot read ({e.strerror or one_line(e)})") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise RsclvizError(f"{path}: invalid JSON ({one_line(e)})") from None
-    except RecursionError:
-        raise RsclvizError(f"{path}: invalid JSON (nested too deeply)") from None
-    if expect is not None and not isinstance(obj, expect):
-        raise RsclvizError(f"{path}: expected a JSON {'object' if expect is dict else expect.__name__}, "
-                           f"got {type(obj).__name__}")
-    return obj
 
 
 def read_config(path: Path) -> tuple[dict, Any]:
@@ -148,7 +42,7 @@ def read_config(path: Path) -> tuple[dict, Any]:
     (state_dim, action_dim, d_cond: positive integers) and "backbone" (path, fingerprint)."""
     from rsclviz.model.config import TrainConfig
 
-    info = _read_json(path, dict)
+    info = read_json(path, dict)
     if info.get("format") != FORMAT or "config" not in info or "model" not in info:
         raise RsclvizError(f"{path}: not an rsclviz training config")
     if not isinstance(info["config"], dict):
@@ -216,26 +110,16 @@ def optimizer_from_tensors(opt: torch.optim.Optimizer, tensors: dict, meta: dict
 def save_checkpoint(run: Path, step: int, vla, opt, param_names: list[list[str]],
                     config_json: dict, trainer_state: dict, keep: int = 2) -> Path:
     """Write RUN/checkpoints/step-N atomically, then latest.json and RUN/model.safetensors + config.json."""
-    from rsclviz.io import atomic_path, make_temp_dir, write_json
-
     ck_root = run / "checkpoints"
-    ck_root.mkdir(parents=True, exist_ok=True)
     name = f"step-{step:08d}"
-    tmp = make_temp_dir(ck_root, name)
-    try:
-        _save_tensors(vla.state_dict(), tmp / MODEL)
+    with atomic_dir(ck_root / name) as tmp:
+        save_tensors(vla.state_dict(), tmp / MODEL)
         (tmp / CONFIG).write_text(json.dumps(config_json, indent=2) + "\n")
         tens, meta = optimizer_to_tensors(opt, param_names)
-        _save_tensors(tens, tmp / OPTIM)
+        save_tensors(tens, tmp / OPTIM)
         (tmp / OPTIM_META).write_text(json.dumps(meta, indent=2) + "\n")
         (tmp / TRAINER).write_text(json.dumps(trainer_state | {"step": step}, indent=2) + "\n")
-        final = ck_root / name
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    final = ck_root / name
     write_json(ck_root / "latest.json", {"step": step, "dir": name})
     with atomic_path(run / MODEL, suffix=".safetensors") as t:
         shutil.copyfile(final / MODEL, t)
@@ -252,7 +136,7 @@ def latest_checkpoint(run: Path) -> Path | None:
     ptr = run / "checkpoints" / "latest.json"
     if not ptr.is_file():
         return None
-    latest = _read_json(ptr, dict)
+    latest = read_json(ptr, dict)
     name = latest.get("dir")
     if not isinstance(name, str) or not name or name in (".", "..") or "/" in name \
             or "\\" in name or "\0" in name:
@@ -284,15 +168,15 @@ def read_metrics(path: Path) -> list[dict]:
 
 def load_training_state(ck: Path, vla, opt) -> dict:
     """Restore weights and optimizer from a checkpoint directory; returns trainer_state.json."""
-    _load_into(vla, _load_tensors(ck / MODEL), ck / MODEL)
-    meta = _read_json(ck / OPTIM_META, dict)
+    _load_into(vla, load_tensors(ck / MODEL), ck / MODEL)
+    meta = read_json(ck / OPTIM_META, dict)
     try:
-        optimizer_from_tensors(opt, _load_tensors(ck / OPTIM), meta)
+        optimizer_from_tensors(opt, load_tensors(ck / OPTIM), meta)
     except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as e:
         if isinstance(e, RsclvizError):
             raise RsclvizError(f"{ck / OPTIM_META}: {e}") from None
         raise RsclvizError(f"{ck / OPTIM_META}: does not describe this optimizer ({one_line(e)})") from None
-    state = _read_json(ck / TRAINER, dict)
+    state = read_json(ck / TRAINER, dict)
     step = state.get("step")
     if isinstance(step, bool) or not isinstance(step, int) or step < 0:
         raise RsclvizError(f"{ck / TRAINER}: 'step' must be a non-negative integer, got {step!r}")
@@ -355,7 +239,7 @@ def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = No
         vla = VLA.from_meta(cfg, info["model"])
     except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as e:
         raise RsclvizError(f"{p / CONFIG}: cannot build the model it describes ({one_line(e)})") from None
-    _load_into(vla, _load_tensors(p / MODEL), p / MODEL)
+    _load_into(vla, load_tensors(p / MODEL), p / MODEL)
     vla.eval()
     if backbone is None:
         run = p if (p / "checkpoints").is_dir() or (p / "backbone").is_dir() else p.parent.parent

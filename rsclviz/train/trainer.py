@@ -129,7 +129,7 @@ def train(data: str | os.PathLike, backbone: str | os.PathLike, out: str | os.Pa
 def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_cache, dist,
            resume_steps) -> dict[str, Any]:
     from rsclviz.datasets.reader import open_dataset
-    from rsclviz.io import write_json, write_text
+    from rsclviz.io import atomic_dir, write_json, write_text
     from rsclviz.model.backbone import load_backbone
     from rsclviz.model.flow import interpolate, sample_time, time_bucket, fm_loss
     from rsclviz.train.cache import FeatureCache
@@ -191,12 +191,9 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
     if dist.is_main:
         out.mkdir(parents=True, exist_ok=True)
         if bb.kind == "native" and not (out / "backbone").is_dir():
-            tmpb = out / ".backbone.tmp"
-            shutil.rmtree(tmpb, ignore_errors=True)
-            tmpb.mkdir()
-            for f in ("backbone.json", "backbone.safetensors"):
-                shutil.copyfile(Path(backbone) / f, tmpb / f)
-            os.replace(tmpb, out / "backbone")
+            with atomic_dir(out / "backbone") as tmpb:
+                for f in ("backbone.json", "backbone.safetensors"):
+                    shutil.copyfile(Path(backbone) / f, tmpb / f)
         if start and metrics_path.exists():   # drop lines logged after the checkpoint we resume
             log = [r for r in ckpt.read_metrics(metrics_path) if r["step"] <= start]
             write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in log))
