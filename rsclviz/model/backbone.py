@@ -19,7 +19,6 @@ cameras, sha256 of the weights).
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import zlib
@@ -209,26 +208,18 @@ class Backbone(nn.Module):
 # ------------------------------------------------------------------------------------------------
 # save / load
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_backbone(model: Backbone, out: str | os.PathLike) -> None:
     """Write backbone.safetensors then backbone.json (config + sha256 of the weights), atomically."""
     from safetensors.torch import save_file
 
-    from rsclviz.io import atomic_path, write_json
+    from rsclviz.io import atomic_path, file_sha256, write_json
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     with atomic_path(out / WEIGHTS, suffix=".safetensors") as tmp:
         save_file(state, str(tmp), metadata={"format": "rsclviz-backbone"})
-    sha = _sha256(out / WEIGHTS)
+    sha = file_sha256(out / WEIGHTS)
     cfg = asdict(model.cfg)
     cfg["channels"] = list(cfg["channels"])
     write_json(out / META, {"format": FORMAT, "kind": "native", "config": cfg, "sha256": sha})
@@ -243,7 +234,7 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
     `cameras` sets the view order for an HF backbone (a native one stores its own)."""
     from safetensors.torch import load_file
 
-    from rsclviz.io import check_safetensors, read_json, refuse_pickle
+    from rsclviz.io import check_safetensors, file_sha256, read_json, refuse_pickle
 
     p = Path(path)
     refuse_pickle(p)
@@ -257,7 +248,7 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
         wpath = p / WEIGHTS
         if not wpath.is_file():
             raise RsclvizError(f"{wpath}: missing backbone weights")
-        sha = _sha256(wpath)
+        sha = file_sha256(wpath)
         if meta.get("sha256") != sha:
             raise RsclvizError(f"{wpath}: weights do not match the sha256 in {META} (corrupt or replaced)")
         try:
