@@ -19,7 +19,6 @@ from rsclviz.cli import main
 from rsclviz.errors import RsclvizError
 from rsclviz.lerobot_policy import display_name, find_lerobot_checkpoint
 from rsclviz.train.checkpoint import FORMAT
-from test_cli_measures import make_bundle
 
 HAS_LEROBOT = importlib.util.find_spec("lerobot") is not None
 
@@ -100,8 +99,8 @@ def test_lerobot_checkpoint_without_preprocessor(tmp_path):
         load_lerobot_policy(ck)
 
 
-def test_analyze_without_matplotlib_writes_nothing(tmp_path):
-    rc, bundle = make_bundle(tmp_path)
+def test_analyze_without_matplotlib_writes_nothing(tmp_path, bundle_from_arrays):
+    rc, bundle = bundle_from_arrays(tmp_path)
     assert rc == 0
     out = tmp_path / "rep"
     code = ("import sys; sys.modules['matplotlib'] = None\n"  # import matplotlib -> ImportError
@@ -114,10 +113,10 @@ def test_analyze_without_matplotlib_writes_nothing(tmp_path):
     assert not out.exists()
 
 
-def test_a_failing_figure_stage_leaves_out_untouched(tmp_path, monkeypatch):
+def test_a_failing_figure_stage_leaves_out_untouched(tmp_path, monkeypatch, bundle_from_arrays):
     import rsclviz.viz.figures as figures
 
-    rc, bundle = make_bundle(tmp_path)
+    rc, bundle = bundle_from_arrays(tmp_path)
     out = tmp_path / "rep"
     out.mkdir()
     (out / "report.md").write_text("old")
@@ -132,8 +131,8 @@ def test_a_failing_figure_stage_leaves_out_untouched(tmp_path, monkeypatch):
     assert (out / "report.md").read_text() == "old"
 
 
-def test_outputs_that_are_not_regular_files_are_refused(tmp_path, capsys):
-    rc, bundle = make_bundle(tmp_path)
+def test_outputs_that_are_not_regular_files_are_refused(tmp_path, capsys, bundle_from_arrays):
+    rc, bundle = bundle_from_arrays(tmp_path)
     (tmp_path / "dir.npz").mkdir()
     os.symlink(bundle, tmp_path / "link.npz")
     for target, kind in (("dir.npz", "a directory"), ("link.npz", "a symlink")):
@@ -164,8 +163,8 @@ def _run_blocking(module: str, argv: list[str], version: str | None = None):
     (None, "rsclviz view needs rerun-sdk >= 0.24, which is not installed here: pip install 'rsclviz[viewer]'"),
     ("0.22.1", "rsclviz view needs rerun-sdk >= 0.24; this environment has 0.22.1"),
 ])
-def test_viewer_without_a_usable_rerun_is_a_one_line_error(tmp_path, version, message):
-    rc, bundle = make_bundle(tmp_path)
+def test_viewer_without_a_usable_rerun_is_a_one_line_error(tmp_path, version, message, bundle_from_arrays):
+    rc, bundle = bundle_from_arrays(tmp_path)
     out = tmp_path / "v.rrd"
     r = _run_blocking("rerun", ["view", str(bundle), "--save", str(out)], version)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr

@@ -6,34 +6,8 @@ import pytest
 from rsclviz.cli import main
 
 
-def write_arrays(d, n_ep=12, t=10, seed=0, nan=False):
-    rng = np.random.default_rng(seed)
-    n = n_ep * t
-    tt = np.tile(np.linspace(0, 1, t), n_ep)
-    states = np.stack([tt, np.sin(2 * tt), tt ** 2], 1) + 0.02 * rng.normal(size=(n, 3))
-    scene = np.repeat(np.arange(n_ep) % 3, t)
-    emb = np.concatenate([states @ rng.normal(size=(3, 8)), np.eye(3)[scene]], 1) + 0.1 * rng.normal(size=(n, 11))
-    if nan:
-        emb[5, 2] = np.nan
-    paths = {}
-    for k, v in dict(embeddings=emb.astype(np.float32), states=states.astype(np.float32),
-                     episode=np.repeat(np.arange(n_ep), t), scene=scene).items():
-        paths[k] = d / f"{k}.npy"
-        np.save(paths[k], v)
-    return paths
-
-
-def make_bundle(tmp_path, name="b.npz", **kw):
-    p = write_arrays(tmp_path, **kw)
-    out = tmp_path / name
-    rc = main(["bundle", "from-arrays", "--embeddings", str(p["embeddings"]), "--states", str(p["states"]),
-               "--episode", str(p["episode"]), "--scene", str(p["scene"]), "--out", str(out),
-               "--meta", '{"layer": "adapter"}'])
-    return rc, out
-
-
-def test_from_arrays_and_analyze_write_the_report(tmp_path, capsys):
-    rc, bundle = make_bundle(tmp_path)
+def test_from_arrays_and_analyze_write_the_report(tmp_path, capsys, bundle_from_arrays):
+    rc, bundle = bundle_from_arrays(tmp_path)
     assert rc == 0 and bundle.exists()
     out = tmp_path / "rep"
     rc = main(["analyze", str(bundle), str(bundle), "--out", str(out), "--n-perm", "20", "--n-boot", "100", "--no-figures"])
@@ -63,8 +37,8 @@ def one_error_line(capsys):
     return err[0]
 
 
-def test_nan_input_is_one_line_exit_2_and_no_file(tmp_path, capsys):
-    rc, out = make_bundle(tmp_path, nan=True)
+def test_nan_input_is_one_line_exit_2_and_no_file(tmp_path, capsys, bundle_from_arrays):
+    rc, out = bundle_from_arrays(tmp_path, nan=True)
     assert rc == 2 and not out.exists()
     assert "'embeddings'" in one_error_line(capsys)
 
@@ -94,8 +68,8 @@ def test_an_npz_given_as_embeddings_is_refused_before_it_is_read(tmp_path, capsy
     (lambda b, t: ["analyze", str(t / "missing.npz"), "--out", str(t / "r")], "no such file"),
     (lambda b, t: ["analyze", str(b), "--out", str(t / "r"), "--knn-metric", "manhattan"], "--knn-metric"),
 ])
-def test_analyze_bad_input(tmp_path, capsys, args_fn, needle):
-    rc, b = make_bundle(tmp_path)
+def test_analyze_bad_input(tmp_path, capsys, args_fn, needle, bundle_from_arrays):
+    rc, b = bundle_from_arrays(tmp_path)
     capsys.readouterr()
     assert main(args_fn(b, tmp_path)) == 2
     assert needle in one_error_line(capsys)
@@ -119,8 +93,8 @@ def test_single_episode_and_unknown_keys_and_mismatch(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
-def test_bundle_info(tmp_path, capsys):
-    _, b = make_bundle(tmp_path)
+def test_bundle_info(tmp_path, capsys, bundle_from_arrays):
+    _, b = bundle_from_arrays(tmp_path)
     capsys.readouterr()
     assert main(["bundle", "info", str(b)]) == 0
     out = capsys.readouterr().out

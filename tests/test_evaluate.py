@@ -10,7 +10,6 @@ import pytest
 from rsclviz.cli import main
 from rsclviz.evaluate import eval_episodes, evaluate, rollout, summarize, wilson, zero_policy
 from rsclviz.sim.rollout import FEATURE_NAMES, simulate
-from test_train_fixtures import make_dataset, one_thread  # noqa: F401
 
 
 def replay_policy(actions: np.ndarray):
@@ -180,7 +179,7 @@ def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_polic
     assert two["per_episode"] == runs[2]["per_episode"]
 
 
-def test_states_from_reads_a_generated_dataset_and_rejects_others(tmp_path, capsys):
+def test_states_from_reads_a_generated_dataset_and_rejects_others(tmp_path, capsys, make_dataset):
     from rsclviz.evaluate import HELD_OUT_BASE, dataset_episodes
     from rsclviz.sim.generate import generate
     from rsclviz.sim.plan import make_args

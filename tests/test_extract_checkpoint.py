@@ -14,11 +14,10 @@ from rsclviz.extract import capture, checkpoint_bundle
 from rsclviz.model.config import TrainConfig
 from rsclviz.train.checkpoint import load_policy
 from rsclviz.train.trainer import train
-from test_train_fixtures import make_backbone, make_dataset, one_thread  # noqa: F401
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, make_dataset, make_backbone):
     root = tmp_path_factory.mktemp("extract")
     data = make_dataset(root / "data", episodes=4, length=20)
     bb = make_backbone(root / "bb", data)

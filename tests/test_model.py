@@ -12,7 +12,6 @@ from rsclviz.model.config import TrainConfig
 from rsclviz.model.flow import euler_sample, interpolate, sample_time, time_bucket
 from rsclviz.model.normalize import MinMax
 from rsclviz.model.vla import VLA
-from test_train_fixtures import one_thread  # noqa: F401
 
 
 def tiny_vla(d_cond=16, **kw):
@@ -93,10 +92,9 @@ def test_backbone_weights_error_without_a_message_is_one_line(tmp_path, monkeypa
         assert str(e.value) == f"{w}: cannot load backbone weights {want}"
 
 
-def test_pretraining_frames_are_strided_to_fit_the_memory_budget(tmp_path):
+def test_pretraining_frames_are_strided_to_fit_the_memory_budget(tmp_path, make_dataset):
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.train.pretrain import _load_frames, pretrain_backbone
-    from test_train_fixtures import make_dataset
 
     data = make_dataset(tmp_path / "data", episodes=2, length=40, size=32)  # 2 cameras, 32x32
     ds = open_dataset(data)

@@ -13,7 +13,6 @@ from rsclviz.errors import RsclvizError
 from rsclviz.sim.annotated import LABEL_DIM, SEED_BASE, annotated_frames, label_slices, object_labels
 from rsclviz.sim.plan import episode_seed
 from rsclviz.sim.rollout import simulate
-from test_train_fixtures import one_thread  # noqa: F401
 
 
 def _phase_rows(traj, names):

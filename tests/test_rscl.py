@@ -14,7 +14,6 @@ from rsclviz.model.config import TrainConfig
 from rsclviz.train.augment import cutoff
 from rsclviz.train.rscl import rscl_loss, soft_dtw, soft_dtw_divergence, soft_targets
 from rsclviz.train.schedule import lambda_at, lr_at, warmup_steps
-from test_train_fixtures import one_thread  # noqa: F401
 
 
 def direct_rscl(z, za, q, tau, beta):

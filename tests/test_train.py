@@ -20,14 +20,11 @@ from rsclviz.train.cache import FeatureCache
 from rsclviz.train.checkpoint import load_policy
 from rsclviz.train.data import TrainData
 from rsclviz.train.trainer import train
-from test_train_fixtures import make_backbone, make_dataset, one_thread  # noqa: F401
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train")
-    data = make_dataset(root / "data")
-    return root, data, make_backbone(root / "bb", data)
+def setup(tmp_path_factory, data_and_backbone):
+    return tmp_path_factory.mktemp("train"), *data_and_backbone
 
 
 def tiny(**kw):
@@ -108,7 +105,7 @@ def test_pickle_files_are_refused(setup, tmp_path):
         load_policy(tmp_path / "weights.pkl")
 
 
-def test_feature_cache_hit_stale_corrupt(setup, tmp_path):
+def test_feature_cache_hit_stale_corrupt(setup, tmp_path, make_dataset):
     root, data, bb_dir = setup
     from rsclviz.model.backbone import load_backbone
     ds, bb = open_dataset(data), load_backbone(bb_dir)
@@ -198,3 +195,11 @@ def test_train_with_hf_backbone(setup, tmp_path):
     assert pol.backbone.kind == "hf" and pol.backbone.cameras == ["front", "wrist"]
     tokens = pol.encode(np.zeros((1, 2, 32, 32, 3), np.uint8), ["reach"])
     assert tokens.shape == (1, 8 + 2 * 16, 16) and pol.embed(tokens)["z"].shape == (1, 16)
+
+
+def test_synthetic_dataset_reads_back(data_and_backbone):
+    ds = open_dataset(data_and_backbone[0])
+    assert ds.cameras == ["front", "wrist"] and ds.num_episodes == 2
+    ep = ds.load_episode(1)
+    assert ep.features["action"].shape == (40, 7) and ep.images["wrist"].shape == (40, 32, 32, 3)
+    assert ds.stats["observation.state"]["min"] is not None

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -17,27 +16,19 @@ from safetensors.torch import load_file
 
 from rsclviz.model.config import TrainConfig
 from rsclviz.train.trainer import train
-from test_train_fixtures import make_backbone, make_dataset, one_thread  # noqa: F401
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("rscl", [True, False])
-def test_two_ranks_match_one_process(tmp_path, rscl):
+def test_two_ranks_match_one_process(tmp_path, rscl, data_and_backbone, free_port):
     torchrun = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
-    data = make_dataset(tmp_path / "data")
-    bb = make_backbone(tmp_path / "bb", data)
+    data, bb = data_and_backbone
     cfg = TrainConfig.for_size("tiny", steps=2, batch_size=64, rscl=rscl)
     single = train(data, bb, tmp_path / "single", cfg, progress=False)
 
     env = os.environ | {"OMP_NUM_THREADS": "1"}
     cmd = [torchrun, "--nproc_per_node", "2", "--master_addr", "127.0.0.1", "--master_port",
-           str(_free_port()), "-m", "rsclviz", "train", "--data", str(data), "--backbone", str(bb),
+           str(free_port()), "-m", "rsclviz", "train", "--data", str(data), "--backbone", str(bb),
            "--out", str(tmp_path / "ddp"), "--size", "tiny", "--steps", "2", "--batch-size", "64",
            "--rscl" if rscl else "--no-rscl", "--no-progress"]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)

@@ -12,7 +12,6 @@ from safetensors.torch import load_file
 
 from rsclviz.model.config import TrainConfig
 from rsclviz.train.trainer import train
-from test_train_fixtures import make_backbone, make_dataset, one_thread  # noqa: F401
 
 KILLED_RUN = r"""
 import os, signal, sys, torch
@@ -29,9 +28,8 @@ train(sys.argv[1], sys.argv[2], sys.argv[3], TrainConfig.for_size("tiny", steps=
 """
 
 
-def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
-    data = make_dataset(tmp_path / "data")
-    bb = make_backbone(tmp_path / "bb", data)
+def test_sigkill_then_resume_matches_uninterrupted(tmp_path, data_and_backbone):
+    data, bb = data_and_backbone
     cfg = TrainConfig.for_size("tiny", steps=8, ckpt_every=3)
     train(data, bb, tmp_path / "straight", cfg, progress=False)
 
