@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Annotated, Optional
@@ -121,8 +122,6 @@ def analyze(
     check_output_dir(out)     # before any work: a bad --out never costs the computation
     for name in ("report.json", "report.md"):
         check_output_file(out / name)
-    from rsclviz.extract import analysis_inputs
-
     refs = None if references is None else tuple(
         r.strip() for r in references.split(",") if r.strip() and r.strip() != "none")
     bundles = analysis_inputs(inputs, data=data, references=refs, stride=stride, progress=True,
@@ -164,3 +163,65 @@ def analyze(
     if paths:
         typer.echo(f"wrote {len(paths)} figure files in {out}: "
                    + ", ".join(sorted({p.stem for p in paths})))
+
+
+def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None = None,
+                    stride: int = 16, progress: bool = False, layer: str | None = None,
+                    layout: str | None = None) -> list[Bundle]:
+    """The bundles to analyze, in the paper's row order: the pre-trained backbone reference,
+    then each input (a bundle .npz, or a checkpoint extracted on `data` at its conditioning
+    layer: rsclviz's adapter output, a LeRobot policy's per-type default, or `layer`), then the
+    ground-truth state reference.
+
+    references None = automatic: "backbone" when an rsclviz checkpoint is among the inputs (its
+    frozen pre-trained backbone; LeRobot policies fine-tune theirs, so they have none) and
+    "proprio" when `data` is given; an explicit tuple must be satisfiable (else RsclvizError).
+    """
+    from rsclviz.checkpoints import checkpoint_kind
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.extract import checkpoint_bundle, extract_checkpoint, reference_bundle
+    from rsclviz.validate import check_int
+
+    check_int("stride", stride, 1)   # also when only bundles come (then it is unused)
+    kinds = {}
+    for p in inputs:
+        if not Path(p).exists():
+            raise RsclvizError(f"{p}: no such file or directory")
+        kinds[p] = checkpoint_kind(p)  # unsupported directories and pickles fail here
+    ckpts = [p for p in inputs if kinds[p] is not None]
+    native = [p for p in ckpts if kinds[p] == "rsclviz"]
+    if ckpts and data is None:
+        raise RsclvizError(f"{ckpts[0]}: a checkpoint input needs --data (the dataset to extract on)")
+    auto = references is None
+    refs = (("backbone",) if native else ()) + (("proprio",) if data is not None else ()) if auto \
+        else tuple(references)
+    unknown = [r for r in refs if r not in ("backbone", "proprio")]
+    if unknown:
+        raise RsclvizError(f"--references: unknown {unknown}; choose from backbone, proprio, none")
+    if "backbone" in refs and not native:
+        raise RsclvizError("--references backbone needs an rsclviz checkpoint input (its frozen "
+                           "pre-trained backbone; a LeRobot policy trains its own)")
+    if "proprio" in refs and data is None:
+        raise RsclvizError("--references proprio needs --data")
+    if any(kinds[p] == "lerobot" for p in ckpts):
+        from rsclviz.lerobot_policy import require_lerobot
+
+        for p in ckpts:
+            if kinds[p] == "lerobot":
+                require_lerobot(p)  # a missing lerobot fails before any work
+    ds = open_dataset(data) if data is not None else None
+    out: list[Bundle] = []
+    if "backbone" in refs:
+        b = checkpoint_bundle(native[0], ds, layer="backbone", stride=stride, progress=progress)
+        out.append(dataclasses.replace(b, meta={**b.meta, "name": "pre-trained backbone"}))
+    for p in inputs:
+        if kinds[p] is None:
+            out.append(Bundle.load(p))
+        else:
+            rs_layer = layer if kinds[p] == "lerobot" else (layer or "adapter")
+            out.append(extract_checkpoint(p, ds, layer=rs_layer,
+                                          layout=layout if kinds[p] == "lerobot" else None,
+                                          stride=stride, progress=progress))
+    if "proprio" in refs:
+        out.append(reference_bundle(ds, "proprio", stride=stride, progress=progress))
+    return out
