@@ -10,7 +10,7 @@ One step (global batch G, this rank's share b = G / world):
    resumable without RNG state, and independent of how the batch is split over ranks;
 2. adapter on the tokens -> h, w; on cutoff(tokens) -> w~ only (`Adapter.summarize`); projector
    -> z, z~ (no second backbone pass: the cutoff acts on the cached tokens);
-3. DiT velocity on x_s; L_FM = masked MSE (padded steps after the episode end excluded);
+3. L_FM = `VLA.flow_loss`: DiT velocity on x_s, masked MSE (padded steps after the episode end excluded);
 4. L_RSCL over the global batch (see `rsclviz.train.distributed` for the gradient bookkeeping);
 5. AdamW (no weight decay on norms and biases), lr warmup 5% + cosine, lambda cosine 1 -> 0.
 
@@ -68,19 +68,21 @@ def make_optimizer(model: nn.Module, cfg: TrainConfig) -> tuple[torch.optim.Adam
 
 
 class TrainStep(nn.Module):
-    """What DDP wraps: one forward of adapter (+ augmented copy), projector and DiT."""
+    """What DDP wraps: one forward of adapter (+ augmented copy), projector and DiT.
+
+    Returns (L_FM from `VLA.flow_loss`, z, z~); z and z~ are None without an augmented copy."""
 
     def __init__(self, vla: VLA):
         super().__init__()
         self.vla = vla
 
-    def forward(self, tokens, aug, state_n, x_s, bucket):
+    def forward(self, tokens, aug, state_n, actions_n, noise, s, valid, denom):
         h, w = self.vla.adapter(tokens)
         z = z_aug = None
         if aug is not None:
             z = self.vla.projector(w)
             z_aug = z if aug is tokens else self.vla.projector(self.vla.adapter.summarize(aug))
-        return self.vla.velocity(h, state_n, x_s, bucket), z, z_aug
+        return self.vla.flow_loss(h, state_n, actions_n, noise, s, valid, denom), z, z_aug
 
 
 def _step_generators(seed: int, step: int) -> tuple[np.random.Generator, torch.Generator, torch.Generator]:
@@ -131,7 +133,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.io import atomic_dir, write_json, write_text
     from rsclviz.model.backbone import load_backbone
-    from rsclviz.model.flow import interpolate, sample_time, time_bucket, fm_loss
+    from rsclviz.model.flow import sample_time
     from rsclviz.train.cache import FeatureCache
 
     out = Path(out)
@@ -225,8 +227,6 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
             noise = torch.randn(cfg.batch_size, cfg.horizon, vla.action_dim, generator=g_noise)[lo:lo + local_b]
             state_n = vla.state_norm(b["state"])
             actions_n = vla.action_norm(b["actions"])
-            x_s, target = interpolate(actions_n, noise, s)
-            bucket = time_bucket(s, cfg.num_timestep_buckets)
             aug = None
             if cfg.rscl:
                 if cfg.augmentation == "none":
@@ -234,14 +234,11 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
                 else:
                     aug, _ = cutoff(b["tokens"], cfg.augmentation, tdata.view_slices, cfg.cutoff_ratio,
                                     g_aug, offset=lo, total=cfg.batch_size)
-            pred, z, z_aug = model(b["tokens"], aug, state_n, x_s, bucket)
-            if cfg.mask_padded_actions:
-                mask = b["valid"]
+            if cfg.mask_padded_actions:   # the global count: this rank's loss is its share of the global mean
                 count = float(tdata.valid[rows_g].sum()) * vla.action_dim
             else:
-                mask = None
                 count = float(cfg.batch_size * cfg.horizon * vla.action_dim)
-            l_fm_local = fm_loss(pred, target, mask, denom=count)     # local share of the global mean
+            l_fm_local, z, z_aug = model(b["tokens"], aug, state_n, actions_n, noise, s, b["valid"], count)
             lam = lambda_at(step, cfg.steps, cfg.lambda_init, cfg.lambda_schedule) if cfg.rscl else 0.0
             loss_bw = dist.world * l_fm_local
             l_rscl = torch.zeros(())
