@@ -213,7 +213,7 @@ def checkpoint_policy(run: str | os.PathLike, execute: int = 16, seed: int = 0) 
     noise from each request's key, the first `execute` actions of each chunk."""
     import torch
 
-    from rsclviz.train.checkpoint import load_policy
+    from rsclviz.policy import load_policy
 
     pol = load_policy(run)
     cams = list(pol.backbone.cameras)
@@ -285,7 +285,7 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
 
         check_output_file(record_rrd)
     if run != "zero":
-        from rsclviz.train.checkpoint import load_policy
+        from rsclviz.policy import load_policy
 
         pol = load_policy(run)  # fail fast on a bad checkpoint, and learn its camera size
         size = image_size or _trained_image_size(pol.info)

@@ -311,7 +311,7 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
 
     import torch
 
-    from rsclviz.train.checkpoint import load_policy
+    from rsclviz.policy import load_policy
 
     if layer not in LAYERS:
         raise RsclvizError(f"--layer must be one of {LAYERS}, got {layer!r}")

@@ -12,7 +12,7 @@ from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
 from rsclviz.extract import capture, checkpoint_bundle
 from rsclviz.model.config import TrainConfig
-from rsclviz.train.checkpoint import load_policy
+from rsclviz.policy import load_policy
 from rsclviz.train.trainer import train
 
 

@@ -29,7 +29,6 @@ from hypothesis import strategies as st
 from rsclviz.bundle import Bundle
 from rsclviz.cli import main
 from rsclviz.errors import RsclvizError
-from test_train_fixtures import make_backbone, make_dataset, one_thread  # noqa: F401
 
 FUZZ = settings(max_examples=12, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,
@@ -37,7 +36,7 @@ FUZZ = settings(max_examples=12, deadline=None, derandomize=True, database=None,
 
 
 @pytest.fixture(scope="module")
-def fx(tmp_path_factory):
+def fx(tmp_path_factory, make_dataset, make_backbone):
     """A tiny dataset, backbone, one-step run and bundle; `work` is scratch space per example."""
     import torch
 
@@ -680,7 +679,7 @@ def test_latest_json_without_dir_or_pointing_outside(fx):
 
 
 def test_a_file_that_is_not_a_checkpoint_is_named_not_its_directory(fx):
-    from rsclviz.train.checkpoint import load_policy
+    from rsclviz.policy import load_policy
 
     with pytest.raises(RsclvizError, match=rf"^{fx['bundle']}: not a training run or checkpoint directory"):
         load_policy(fx["bundle"])

@@ -17,7 +17,7 @@ from rsclviz.extract import checkpoint_bundle
 from rsclviz.io import umask_mode
 from rsclviz.model.config import TrainConfig
 from rsclviz.train.cache import FeatureCache
-from rsclviz.train.checkpoint import load_policy
+from rsclviz.policy import load_policy
 from rsclviz.train.data import TrainData
 from rsclviz.train.trainer import train
 

@@ -12,23 +12,20 @@ Each checkpoint directory is written under a temporary name and renamed when com
 and the top-level files are replaced atomically afterwards, so a SIGKILL at any moment leaves the
 previous complete checkpoint usable.
 
-    policy = load_policy("runs/rscl")          # VLA + frozen backbone + config, eval mode
+Loading a run for inference is `rsclviz.policy.load_policy`.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import (atomic_dir, atomic_path, load_tensors, one_line, read_json, refuse_pickle,
-                        save_tensors, write_json)
+from rsclviz.io import atomic_dir, atomic_path, load_tensors, one_line, read_json, save_tensors, write_json
 
 FORMAT = 1
 MODEL, CONFIG, OPTIM, OPTIM_META, TRAINER = ("model.safetensors", "config.json", "optimizer.safetensors",
@@ -168,7 +165,7 @@ def read_metrics(path: Path) -> list[dict]:
 
 def load_training_state(ck: Path, vla, opt) -> dict:
     """Restore weights and optimizer from a checkpoint directory; returns trainer_state.json."""
-    _load_into(vla, load_tensors(ck / MODEL), ck / MODEL)
+    load_weights(vla, ck / MODEL)
     meta = read_json(ck / OPTIM_META, dict)
     try:
         optimizer_from_tensors(opt, load_tensors(ck / OPTIM), meta)
@@ -183,69 +180,20 @@ def load_training_state(ck: Path, vla, opt) -> dict:
     return state
 
 
-def _load_into(vla, state: dict, where: Path) -> None:
+def load_weights(vla, path: Path) -> None:
+    """Load a model.safetensors into `vla` (strict: every tensor, matching shapes)."""
+    state = load_tensors(path)
     try:
         vla.load_state_dict(state, strict=True)
     except RuntimeError as e:
-        raise RsclvizError(f"{where}: weights do not match the model ({str(e).splitlines()[0]})") from None
+        raise RsclvizError(f"{path}: weights do not match the model ({str(e).splitlines()[0]})") from None
 
 
-@dataclass
-class Policy:
-    """A trained VLA with its frozen backbone. See `rsclviz.model.vla.VLA` for the parts."""
-    vla: Any
-    backbone: Any
-    config: Any
-    info: dict
+def __getattr__(name: str):
+    # Policy and load_policy moved to rsclviz.policy; the old import path keeps working. Lazy:
+    # rsclviz.policy imports this module.
+    if name in ("Policy", "load_policy"):
+        from rsclviz import policy
 
-    @torch.no_grad()
-    def encode(self, images, texts) -> torch.Tensor:
-        """uint8 [B, V, H, W, 3] (views in backbone.cameras order), B instructions -> tokens [B, N, d]."""
-        return self.backbone.encode(torch.as_tensor(images), list(texts)).tokens
-
-    @torch.no_grad()
-    def embed(self, tokens: torch.Tensor) -> dict[str, torch.Tensor]:
-        """tokens [B, N, d] -> {"h": [B, N, d], "w": [B, d], "z": [B, p]}."""
-        return self.vla.embed(tokens)
-
-    @torch.no_grad()
-    def predict(self, tokens: torch.Tensor, state: torch.Tensor, seed: int = 0,
-                noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Raw-unit action chunks [B, H, A] from tokens and raw states [B, S] (4 Euler steps),
-        starting from `noise` [B, H, A] (default: drawn from `seed`)."""
-        if noise is not None:
-            return self.vla.predict(tokens, state, noise=noise)
-        return self.vla.predict(tokens, state, torch.Generator().manual_seed(seed))
-
-
-def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = None) -> Policy:
-    """Load RUN (its top-level model.safetensors) or a RUN/checkpoints/step-N directory.
-
-    The backbone is RUN/backbone when present, else the path recorded in config.json (or
-    `backbone` when given). Nothing is unpickled: a .pt/.pkl path is refused."""
-    from rsclviz.model.backbone import load_backbone
-    from rsclviz.model.vla import VLA
-
-    p = Path(path)
-    refuse_pickle(p)
-    if p.is_file():
-        if p.name not in (CONFIG, MODEL):
-            raise RsclvizError(f"{p}: not a training run or checkpoint directory (a file)")
-        p = p.parent
-    if not (p / CONFIG).is_file():
-        raise RsclvizError(f"{p}: not a training run or checkpoint (no {CONFIG})")
-    info, cfg = read_config(p / CONFIG)
-    try:
-        vla = VLA.from_meta(cfg, info["model"])
-    except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as e:
-        raise RsclvizError(f"{p / CONFIG}: cannot build the model it describes ({one_line(e)})") from None
-    _load_into(vla, load_tensors(p / MODEL), p / MODEL)
-    vla.eval()
-    if backbone is None:
-        run = p if (p / "checkpoints").is_dir() or (p / "backbone").is_dir() else p.parent.parent
-        local = run / "backbone"
-        backbone = local if local.is_dir() else info["backbone"]["path"]
-    bb = load_backbone(backbone, cameras=info["backbone"].get("cameras"))
-    if bb.fingerprint != info["backbone"]["fingerprint"]:
-        raise RsclvizError(f"{backbone}: backbone weights differ from the ones this run was trained with")
-    return Policy(vla, bb, cfg, info)
+        return getattr(policy, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
