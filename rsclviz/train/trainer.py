@@ -36,11 +36,17 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
+from rsclviz.io import atomic_dir, atomic_path, check_output_dir, removed_on_failure, write_json, write_text
+from rsclviz.model.backbone import load_backbone
 from rsclviz.model.config import TrainConfig
+from rsclviz.model.flow import sample_time
 from rsclviz.model.vla import VLA
+from rsclviz.progress import make_progress
 from rsclviz.train import checkpoint as ckpt
 from rsclviz.train.augment import cutoff
+from rsclviz.train.cache import FeatureCache
 from rsclviz.train.data import TrainData, global_rows
 from rsclviz.train.distributed import DistInfo, all_reduce_sum, barrier, gather_keep_grad, init_from_env
 from rsclviz.train.rscl import rscl_loss, soft_targets
@@ -110,8 +116,6 @@ def train(data: str | os.PathLike, backbone: str | os.PathLike, out: str | os.Pa
         if not isinstance(cfg, TrainConfig):
             raise RsclvizError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
         cfg.validate()
-        from rsclviz.io import check_output_dir, removed_on_failure
-
         if cache_dir is not None:
             check_output_dir(cache_dir)
         if resume and Path(out).is_dir() and ckpt.latest_checkpoint(Path(out)) is not None:
@@ -130,163 +134,31 @@ def train(data: str | os.PathLike, backbone: str | os.PathLike, out: str | os.Pa
 
 def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_cache, dist,
            resume_steps) -> dict[str, Any]:
-    from rsclviz.datasets.reader import open_dataset
-    from rsclviz.io import atomic_dir, write_json, write_text
-    from rsclviz.model.backbone import load_backbone
-    from rsclviz.model.flow import sample_time
-    from rsclviz.train.cache import FeatureCache
-
     out = Path(out)
-    ck_dir = ckpt.latest_checkpoint(out) if out.is_dir() else None
-    if not resume and out.is_dir() and (ck_dir is not None or (out / "metrics.jsonl").exists()):
-        raise RsclvizError(f"{out}: a run already exists there (pass --resume to continue it)")
-    if resume and ck_dir is not None:
-        cfg = ckpt.read_config(ck_dir / ckpt.CONFIG)[1]
-        if resume_steps is not None:
-            cfg = cfg.replace(steps=resume_steps)
+    cfg, ck_dir = _run_config(out, cfg, resume, resume_steps)
     if cfg.batch_size % dist.world:
         raise RsclvizError(f"batch size {cfg.batch_size} is not divisible by {dist.world} ranks")
-    local_b = cfg.batch_size // dist.world
     torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-
-    ds = open_dataset(data)
-    bb = load_backbone(backbone)
-    if not bb.cameras:
-        bb.set_cameras(ds.cameras)
-    if bb.d % cfg.adapter_heads:
-        raise RsclvizError(f"config: the backbone width {bb.d} is not divisible by adapter_heads "
-                           f"{cfg.adapter_heads}")
-    n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
-    if n_frames < cfg.batch_size:
-        raise RsclvizError(f"{ds.root}: {n_frames} frames, fewer than the batch_size {cfg.batch_size}")
-    if use_cache:
-        root = Path(cache_dir) if cache_dir is not None else Path(backbone) / "cache"
-        if dist.is_main:
-            cache = FeatureCache.open_or_build(ds, bb, root, progress=progress)
-        barrier(dist)
-        if not dist.is_main:
-            cache = FeatureCache.open_or_build(ds, bb, root, build=False)
-        tdata = TrainData.from_cache(ds, cache, cfg.horizon)
-        cache_info = {"path": os.fspath(cache.path), "key": cache.key, "status": cache.status}
-    else:
-        tdata = TrainData.from_backbone(ds, bb, cfg.horizon)
-        cache_info = {"path": None, "status": "disabled (re-encoding every batch)"}
-    st, ac = ds.stats or {}, ds.stats or {}
-    if "observation.state" not in st or "action" not in ac:
-        raise RsclvizError(f"{ds.root}: meta/stats.json lacks observation.state / action statistics")
-    vla = VLA(cfg, bb.d, st["observation.state"]["min"], st["observation.state"]["max"],
-              ac["action"]["min"], ac["action"]["max"])
+    torch.manual_seed(cfg.seed)   # the model's initial weights
+    ds, bb, tdata, cache_info = _training_data(data, backbone, cfg, cache_dir, use_cache, dist, progress)
+    vla = _model(ds, bb, cfg)
     opt, names = make_optimizer(vla, cfg)
-    start = 0
-    if resume and ck_dir is not None:
-        state = ckpt.load_training_state(ck_dir, vla, opt)
-        start = int(state["step"])
+    start = int(ckpt.load_training_state(ck_dir, vla, opt)["step"]) if ck_dir is not None else 0
     config_json = {"format": ckpt.FORMAT, "config": cfg.to_json(), "model": vla.meta(),
                    "backbone": {"path": os.fspath(Path(backbone).resolve()), "kind": bb.kind,
                                 "fingerprint": bb.fingerprint, "cameras": bb.cameras, "d": bb.d},
                    "dataset": {"path": os.fspath(Path(ds.root).resolve()), "cameras": ds.cameras,
                                "frames": len(tdata)},
                    "cache": cache_info, "param_counts": vla.param_counts()}
-    metrics_path = out / "metrics.jsonl"
-    log: list[dict] = []
-    if dist.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        if bb.kind == "native" and not (out / "backbone").is_dir():
-            with atomic_dir(out / "backbone") as tmpb:
-                for f in ("backbone.json", "backbone.safetensors"):
-                    shutil.copyfile(Path(backbone) / f, tmpb / f)
-        if start and metrics_path.exists():   # drop lines logged after the checkpoint we resume
-            log = [r for r in ckpt.read_metrics(metrics_path) if r["step"] <= start]
-            write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in log))
-        elif metrics_path.exists():
-            metrics_path.unlink()
+    log = _prepare_out(out, backbone, bb, start) if dist.is_main else []
     model: nn.Module = TrainStep(vla)
     if dist.enabled:
         model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=not cfg.rscl)
     model.train()
 
-    first: dict | None = None
     t0 = time.perf_counter()
-    mf = open(metrics_path, "a") if dist.is_main else None
-    bar, task = None, None
-    if progress and dist.is_main:
-        from rsclviz.progress import make_progress
-        bar = make_progress()
-        bar.start()
-        task = bar.add_task("train" + (" (RS-CL)" if cfg.rscl else ""), total=cfg.steps, completed=start, info="")
-    try:
-        for step in range(start + 1, cfg.steps + 1):
-            np_rng, g_noise, g_aug = _step_generators(cfg.seed, step)
-            rows_g = global_rows(step, cfg.batch_size, len(tdata), cfg.seed)
-            lo = dist.rank * local_b
-            rows = rows_g[lo:lo + local_b]
-            b = tdata.batch(rows)
-            s = sample_time(cfg.batch_size, np_rng, cfg.noise_beta_alpha, cfg.noise_beta_beta,
-                            cfg.noise_s)[lo:lo + local_b]
-            noise = torch.randn(cfg.batch_size, cfg.horizon, vla.action_dim, generator=g_noise)[lo:lo + local_b]
-            state_n = vla.state_norm(b["state"])
-            actions_n = vla.action_norm(b["actions"])
-            aug = None
-            if cfg.rscl:
-                if cfg.augmentation == "none":
-                    aug = b["tokens"]
-                else:
-                    aug, _ = cutoff(b["tokens"], cfg.augmentation, tdata.view_slices, cfg.cutoff_ratio,
-                                    g_aug, offset=lo, total=cfg.batch_size)
-            if cfg.mask_padded_actions:   # the global count: this rank's loss is its share of the global mean
-                count = float(tdata.valid[rows_g].sum()) * vla.action_dim
-            else:
-                count = float(cfg.batch_size * cfg.horizon * vla.action_dim)
-            l_fm_local, z, z_aug = model(b["tokens"], aug, state_n, actions_n, noise, s, b["valid"], count)
-            lam = lambda_at(step, cfg.steps, cfg.lambda_init, cfg.lambda_schedule) if cfg.rscl else 0.0
-            loss_bw = dist.world * l_fm_local
-            l_rscl = torch.zeros(())
-            h_w = None
-            scale = 1.0
-            if cfg.rscl:
-                zg, zag = gather_keep_grad(z, dist), gather_keep_grad(z_aug, dist)
-                bg = tdata.batch(rows_g) if dist.enabled else b
-                w = soft_targets(cfg.soft_target, cfg.beta, state=vla.state_norm(bg["state"]),
-                                 next_action=vla.action_norm(bg["next_action"]),
-                                 action_seq=vla.action_norm(bg["actions"]), gamma=cfg.dtw_gamma,
-                                 batch=cfg.batch_size)
-                l_rscl = rscl_loss(zg, zag, w, cfg.tau)   # per-anchor mean: logged, vs its floor
-                h_w = float(-(w * torch.log(w.clamp_min(1e-30))).sum(1).mean())   # L_RSCL's floor
-                scale = float(zg.shape[0]) if cfg.rscl_reduction == "sum" else 1.0
-                loss_bw = loss_bw + dist.world * lam * scale * l_rscl
-            lr = lr_at(step, cfg.steps, cfg.lr, cfg.warmup_ratio)
-            for grp in opt.param_groups:
-                grp["lr"] = lr
-            opt.zero_grad(set_to_none=True)
-            loss_bw.backward()
-            opt.step()
-            fm = float(all_reduce_sum(l_fm_local.detach(), dist))
-            rs = float(l_rscl.detach())
-            rec = {"step": step, "loss": fm + lam * scale * rs, "fm": fm, "rscl": rs if cfg.rscl else None,
-                   "rscl_floor": h_w, "lambda": lam, "lr": lr,
-                   "time_s": round(time.perf_counter() - t0, 4)}
-            if first is None:
-                first = rec
-            if dist.is_main:
-                if step % cfg.log_every == 0 or step == cfg.steps or step == start + 1:
-                    mf.write(json.dumps(rec) + "\n")
-                    mf.flush()
-                    log.append(rec)
-                if bar is not None:
-                    info = f"fm {fm:.4f}" + (f"  rscl {rs:.3f}  λ {lam:.3f}" if cfg.rscl else "")
-                    bar.update(task, advance=1, info=info)
-                if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                    ckpt.save_checkpoint(out, step, vla, opt, names, config_json,
-                                         {"seed": cfg.seed, "time_s": rec["time_s"]},
-                                         keep=cfg.keep_checkpoints)
-            if callback is not None:
-                callback(step, rec)
-    finally:
-        if bar is not None:
-            bar.stop()
-        if mf is not None:
-            mf.close()
+    first = _run_steps(out, model, vla, opt, names, tdata, cfg, config_json, dist, start, log,
+                       progress, callback)
     barrier(dist)
     elapsed = time.perf_counter() - t0
     summary = {"steps": cfg.steps, "resumed_from": start, "time_s": round(elapsed, 2),
@@ -302,13 +174,175 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
     return summary
 
 
+def _run_config(out: Path, cfg: TrainConfig, resume: bool,
+                resume_steps: int | None) -> tuple[TrainConfig, Path | None]:
+    """The config to train with and the checkpoint to resume (None: a fresh start). A fresh run
+    refuses an OUT that already holds one; a resumed run takes its saved config."""
+    ck_dir = ckpt.latest_checkpoint(out) if out.is_dir() else None
+    if not resume and out.is_dir() and (ck_dir is not None or (out / "metrics.jsonl").exists()):
+        raise RsclvizError(f"{out}: a run already exists there (pass --resume to continue it)")
+    if ck_dir is None:
+        return cfg, None
+    cfg = ckpt.read_config(ck_dir / ckpt.CONFIG)[1]
+    if resume_steps is not None:
+        cfg = cfg.replace(steps=resume_steps)
+    return cfg, ck_dir
+
+
+def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool, dist: DistInfo,
+                   progress: bool) -> tuple[Any, Any, TrainData, dict]:
+    """(dataset, frozen backbone, training data, cache info): the backbone's tokens come from the
+    feature cache (built by rank 0, opened by the others) or, without it, from the backbone."""
+    ds = open_dataset(data)
+    bb = load_backbone(backbone)
+    if not bb.cameras:
+        bb.set_cameras(ds.cameras)
+    if bb.d % cfg.adapter_heads:
+        raise RsclvizError(f"config: the backbone width {bb.d} is not divisible by adapter_heads "
+                           f"{cfg.adapter_heads}")
+    n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
+    if n_frames < cfg.batch_size:
+        raise RsclvizError(f"{ds.root}: {n_frames} frames, fewer than the batch_size {cfg.batch_size}")
+    if not use_cache:
+        return (ds, bb, TrainData.from_backbone(ds, bb, cfg.horizon),
+                {"path": None, "status": "disabled (re-encoding every batch)"})
+    root = Path(cache_dir) if cache_dir is not None else Path(backbone) / "cache"
+    if dist.is_main:
+        cache = FeatureCache.open_or_build(ds, bb, root, progress=progress)
+    barrier(dist)
+    if not dist.is_main:
+        cache = FeatureCache.open_or_build(ds, bb, root, build=False)
+    return (ds, bb, TrainData.from_cache(ds, cache, cfg.horizon),
+            {"path": os.fspath(cache.path), "key": cache.key, "status": cache.status})
+
+
+def _model(ds, bb, cfg: TrainConfig) -> VLA:
+    """A new VLA for the backbone's width, normalising with the dataset's state / action ranges."""
+    st, ac = ds.stats or {}, ds.stats or {}
+    if "observation.state" not in st or "action" not in ac:
+        raise RsclvizError(f"{ds.root}: meta/stats.json lacks observation.state / action statistics")
+    return VLA(cfg, bb.d, st["observation.state"]["min"], st["observation.state"]["max"],
+               ac["action"]["min"], ac["action"]["max"])
+
+
+def _prepare_out(out: Path, backbone, bb, start: int) -> list[dict]:
+    """Rank 0: OUT with a copy of a native backbone, and metrics.jsonl cut back to the resumed
+    step (removed on a fresh start); returns the records kept."""
+    metrics_path = out / "metrics.jsonl"
+    log: list[dict] = []
+    out.mkdir(parents=True, exist_ok=True)
+    if bb.kind == "native" and not (out / "backbone").is_dir():
+        with atomic_dir(out / "backbone") as tmpb:
+            for f in ("backbone.json", "backbone.safetensors"):
+                shutil.copyfile(Path(backbone) / f, tmpb / f)
+    if start and metrics_path.exists():   # drop lines logged after the checkpoint we resume
+        log = [r for r in ckpt.read_metrics(metrics_path) if r["step"] <= start]
+        write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in log))
+    elif metrics_path.exists():
+        metrics_path.unlink()
+    return log
+
+
+def _run_steps(out: Path, model: nn.Module, vla: VLA, opt, names, tdata: TrainData, cfg: TrainConfig,
+               config_json: dict, dist: DistInfo, start: int, log: list[dict], progress: bool,
+               callback: StepCallback | None) -> dict | None:
+    """Steps start+1 .. cfg.steps; rank 0 appends the logged records to metrics.jsonl and `log`,
+    drives the progress bar and writes the checkpoints. Returns the first step's record."""
+    first: dict | None = None
+    t0 = time.perf_counter()
+    mf = open(out / "metrics.jsonl", "a") if dist.is_main else None
+    bar, task = None, None
+    if progress and dist.is_main:
+        bar = make_progress()
+        bar.start()
+        task = bar.add_task("train" + (" (RS-CL)" if cfg.rscl else ""), total=cfg.steps, completed=start, info="")
+    try:
+        for step in range(start + 1, cfg.steps + 1):
+            rec = _step(step, model, vla, opt, tdata, cfg, dist) | {"time_s": round(time.perf_counter() - t0, 4)}
+            if first is None:
+                first = rec
+            if dist.is_main:
+                if step % cfg.log_every == 0 or step == cfg.steps or step == start + 1:
+                    mf.write(json.dumps(rec) + "\n")
+                    mf.flush()
+                    log.append(rec)
+                if bar is not None:
+                    info = f"fm {rec['fm']:.4f}" + (f"  rscl {rec['rscl']:.3f}  λ {rec['lambda']:.3f}" if cfg.rscl else "")
+                    bar.update(task, advance=1, info=info)
+                if step % cfg.ckpt_every == 0 or step == cfg.steps:
+                    ckpt.save_checkpoint(out, step, vla, opt, names, config_json,
+                                         {"seed": cfg.seed, "time_s": rec["time_s"]},
+                                         keep=cfg.keep_checkpoints)
+            if callback is not None:
+                callback(step, rec)
+    finally:
+        if bar is not None:
+            bar.stop()
+        if mf is not None:
+            mf.close()
+    return first
+
+
+def _step(step: int, model: nn.Module, vla: VLA, opt, tdata: TrainData, cfg: TrainConfig,
+          dist: DistInfo) -> dict:
+    """One optimisation step on this rank's share of global batch `step`; returns its record
+    (step, loss, fm, rscl, rscl_floor, lambda, lr)."""
+    local_b = cfg.batch_size // dist.world
+    np_rng, g_noise, g_aug = _step_generators(cfg.seed, step)
+    rows_g = global_rows(step, cfg.batch_size, len(tdata), cfg.seed)
+    lo = dist.rank * local_b
+    rows = rows_g[lo:lo + local_b]
+    b = tdata.batch(rows)
+    s = sample_time(cfg.batch_size, np_rng, cfg.noise_beta_alpha, cfg.noise_beta_beta,
+                    cfg.noise_s)[lo:lo + local_b]
+    noise = torch.randn(cfg.batch_size, cfg.horizon, vla.action_dim, generator=g_noise)[lo:lo + local_b]
+    state_n = vla.state_norm(b["state"])
+    actions_n = vla.action_norm(b["actions"])
+    aug = None
+    if cfg.rscl:
+        if cfg.augmentation == "none":
+            aug = b["tokens"]
+        else:
+            aug, _ = cutoff(b["tokens"], cfg.augmentation, tdata.view_slices, cfg.cutoff_ratio,
+                            g_aug, offset=lo, total=cfg.batch_size)
+    if cfg.mask_padded_actions:   # the global count: this rank's loss is its share of the global mean
+        count = float(tdata.valid[rows_g].sum()) * vla.action_dim
+    else:
+        count = float(cfg.batch_size * cfg.horizon * vla.action_dim)
+    l_fm_local, z, z_aug = model(b["tokens"], aug, state_n, actions_n, noise, s, b["valid"], count)
+    lam = lambda_at(step, cfg.steps, cfg.lambda_init, cfg.lambda_schedule) if cfg.rscl else 0.0
+    loss_bw = dist.world * l_fm_local
+    l_rscl = torch.zeros(())
+    h_w = None
+    scale = 1.0
+    if cfg.rscl:
+        zg, zag = gather_keep_grad(z, dist), gather_keep_grad(z_aug, dist)
+        bg = tdata.batch(rows_g) if dist.enabled else b
+        w = soft_targets(cfg.soft_target, cfg.beta, state=vla.state_norm(bg["state"]),
+                         next_action=vla.action_norm(bg["next_action"]),
+                         action_seq=vla.action_norm(bg["actions"]), gamma=cfg.dtw_gamma,
+                         batch=cfg.batch_size)
+        l_rscl = rscl_loss(zg, zag, w, cfg.tau)   # per-anchor mean: logged, vs its floor
+        h_w = float(-(w * torch.log(w.clamp_min(1e-30))).sum(1).mean())   # L_RSCL's floor
+        scale = float(zg.shape[0]) if cfg.rscl_reduction == "sum" else 1.0
+        loss_bw = loss_bw + dist.world * lam * scale * l_rscl
+    lr = lr_at(step, cfg.steps, cfg.lr, cfg.warmup_ratio)
+    for grp in opt.param_groups:
+        grp["lr"] = lr
+    opt.zero_grad(set_to_none=True)
+    loss_bw.backward()
+    opt.step()
+    fm = float(all_reduce_sum(l_fm_local.detach(), dist))
+    rs = float(l_rscl.detach())
+    return {"step": step, "loss": fm + lam * scale * rs, "fm": fm, "rscl": rs if cfg.rscl else None,
+            "rscl_floor": h_w, "lambda": lam, "lr": lr}
+
+
 def plot_losses(log: list[dict], path: Path, title: str = "") -> None:
     """Loss curves (L_FM, L_RSCL, lambda) to a PNG, atomically."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from rsclviz.io import atomic_path
 
     if not log:
         return
