@@ -16,14 +16,28 @@ import dataclasses
 import hashlib
 import json
 import os
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from rsclviz.bundle import Bundle
+from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
-from rsclviz.io import file_sha256, write_json
+from rsclviz.extract import checkpoint_bundle, reference_bundle
+from rsclviz.io import check_output_dir, file_sha256, write_json
+from rsclviz.model.backbone import BackboneConfig
+from rsclviz.model.config import SIZES, TrainConfig
+from rsclviz.report import Protocol, build_report, bundle_phases, write_report
+from rsclviz.sim.generate import generate
+from rsclviz.sim.plan import make_args
+from rsclviz.train.pretrain import pretrain_backbone
+from rsclviz.train.trainer import train
+from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_choice, check_int
+from rsclviz.viz import require_rerun
+from rsclviz.viz.figures import report_figures
 
 PRESETS = ("quick", "paper")
 
@@ -54,8 +68,6 @@ class PipelineConfig:
         if self.backbone_objective not in ("simclr", "grounding"):
             raise RsclvizError(f"backbone_objective must be simclr or grounding, got {self.backbone_objective!r}")
         if self.train_settings:
-            from rsclviz.model.config import TrainConfig
-
             fixed = {"seed", "rscl"} & {k for k, _ in self.train_settings}
             if fixed:
                 raise RsclvizError(f"train_settings: {', '.join(sorted(fixed))} are set by the pipeline")
@@ -64,9 +76,6 @@ class PipelineConfig:
             raise RsclvizError("--seeds: give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise RsclvizError(f"--seeds: duplicate seeds in {list(self.seeds)}")
-        from rsclviz.model.config import SIZES
-        from rsclviz.validate import MAX_SEED, check_choice, check_int
-
         check_choice("size", self.size, SIZES)
         for s in self.seeds:
             check_int("seeds", s, 0, MAX_SEED)
@@ -82,9 +91,6 @@ class PipelineConfig:
     def check(self) -> None:
         """Every value of every stage, before the first stage runs (generator arguments, backbone
         and training configs): a bad value never costs the stages before the one it reaches."""
-        from rsclviz.model.backbone import BackboneConfig
-        from rsclviz.model.config import TrainConfig
-
         self.generate_args()
         BackboneConfig.for_size(self.size, objective=self.backbone_objective,
                                 **({"steps": self.pretrain_steps} if self.pretrain_steps else {}))
@@ -93,8 +99,6 @@ class PipelineConfig:
                                                **({"steps": self.steps} if self.steps else {})})
 
     def generate_args(self):
-        from rsclviz.sim.plan import make_args
-
         return make_args(preset=None if self.episodes else self.preset, episodes=self.episodes,
                          tasks=self.tasks, families=None, image_size=self.image_size,
                          seed=self.generator_seed, replay_from=None)
@@ -149,45 +153,64 @@ class Stages:
 def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
                  progress: bool = True, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) the pipeline into `out`; returns the final report dict."""
-    from rsclviz.datasets.reader import open_dataset
-    from rsclviz.extract import checkpoint_bundle, reference_bundle
-    from rsclviz.train.pretrain import pretrain_backbone
-    from rsclviz.model.config import TrainConfig
-    from rsclviz.report import Protocol, build_report, write_report
-    from rsclviz.sim.generate import generate
-    from rsclviz.train.trainer import train
-    from rsclviz.viz.figures import report_figures
-
-    from rsclviz.io import check_output_dir
-    from rsclviz.validate import MAX_WORKERS, check_int
-
     out = Path(out)
     cfg.check()
     check_int("workers", workers, 1, MAX_WORKERS)
     check_output_dir(out)
     out.mkdir(parents=True, exist_ok=True)
-    stages = Stages(out, log)
+    job = _Job(out, cfg, Stages(out, log), workers, progress, log)
     write_json(out / "pipeline.json", {"config": asdict(cfg)})
 
-    # 1. data
-    data = out / "data"
-    gen_args = cfg.generate_args()
+    data, gen_args = _data_stage(job)                                    # 1. data
+    ds = open_dataset(data)
     gen_inputs = gen_args.to_json()
+    backbone, bb_inputs = _backbone_stage(job, data, gen_inputs)         # 2. backbone
+    runs = _training_stages(job, data, backbone, bb_inputs)              # 3. training
+    named, proprio = _extraction_stages(job, ds, runs, gen_inputs)       # 4. bundles
+    evals = _evaluation_stages(job, runs, gen_args) if cfg.eval_episodes > 0 else {}  # 5. (optional)
+    bundles = {seed: [Bundle.load(p) for _, p in named[seed]] + [Bundle.load(proprio)]
+               for seed in cfg.seeds}
+    protocol = Protocol(n_perm=cfg.n_perm, seed=cfg.seeds[0])
+    # task phases once for all bundles (they share the dataset's states): report, figures, viewer
+    flat = iter(bundle_phases([b for s in cfg.seeds for b in bundles[s]], protocol.n_phases))
+    phases = {s: [next(flat) for _ in bundles[s]] for s in cfg.seeds}
+    per_seed, report = _report(job, ds, runs, bundles, phases, protocol, evals)   # 6. analysis
+    s0 = cfg.seeds[0]
+    report_figures(bundles[s0], per_seed[s0], out, methods=cfg.projections, seed=s0, phases=phases[s0])
+    _viewer(job, bundles[s0], ds, per_seed[s0], protocol.n_phases, phases[s0])    # 7. Rerun recording
+    return report
+
+
+@dataclass
+class _Job:
+    """What every stage of one pipeline run needs."""
+    out: Path
+    cfg: PipelineConfig
+    stages: Stages
+    workers: int
+    progress: bool
+    log: Callable[[str], None]
+
+
+def _data_stage(job: _Job):
+    """OUT/data: the generated LeRobot dataset; returns its path and the generator arguments."""
+    cfg, data = job.cfg, job.out / "data"
+    gen_args = cfg.generate_args()
 
     def stage_data():
-        import shutil
         if data.exists():  # a finished dataset from other arguments: regenerate from scratch
             shutil.rmtree(data)
-        r = generate(data, gen_args, workers=workers, progress=progress)
+        r = generate(data, gen_args, workers=job.workers, progress=job.progress)
         return {"episodes": r.episodes, "frames": r.frames, "seconds": r.seconds}
 
-    stages.run("data", gen_inputs, [data / "meta" / "info.json"], stage_data)
-    ds = open_dataset(data)
+    job.stages.run("data", gen_args.to_json(), [data / "meta" / "info.json"], stage_data)
+    return data, gen_args
 
-    # 2. backbone (frozen "VLM", self-supervised on the camera frames only)
-    backbone = out / "backbone"
-    from rsclviz.model.backbone import BackboneConfig
 
+def _backbone_stage(job: _Job, data: Path, gen_inputs: dict) -> tuple[Path, dict]:
+    """OUT/backbone: the frozen "VLM", self-supervised on the camera frames only; returns its
+    path and the stage's inputs (the training stages depend on them)."""
+    cfg, backbone = job.cfg, job.out / "backbone"
     # the effective settings, so a changed default re-runs the stage instead of reusing it
     bb_inputs = {"data": gen_inputs, "size": cfg.size,
                  "config": asdict(BackboneConfig.for_size(
@@ -195,15 +218,19 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
                      **({"steps": cfg.pretrain_steps} if cfg.pretrain_steps else {})))}
 
     def stage_backbone():
-        import shutil
         if backbone.exists():
             shutil.rmtree(backbone)
         return pretrain_backbone(data, backbone, size=cfg.size, steps=cfg.pretrain_steps,
-                                 progress=progress, objective=cfg.backbone_objective, workers=workers)
+                                 progress=job.progress, objective=cfg.backbone_objective,
+                                 workers=job.workers)
 
-    stages.run("backbone", bb_inputs, [backbone], stage_backbone)
+    job.stages.run("backbone", bb_inputs, [backbone], stage_backbone)
+    return backbone, bb_inputs
 
-    # 3. training: action-only and RS-CL per seed
+
+def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> dict[tuple[str, int], Path]:
+    """OUT/runs/<kind>-seed<s>: an action-only and an RS-CL model per seed."""
+    cfg, out = job.cfg, job.out
     runs: dict[tuple[str, int], Path] = {}
     for seed in cfg.seeds:
         for kind, rscl in (("action_only", False), ("rscl", True)):
@@ -217,15 +244,18 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
             def stage_train(run=run, tcfg=tcfg):
                 # a killed run resumes from its last checkpoint (same final weights)
                 s = train(data, backbone, run, tcfg, resume=run.exists(),
-                          cache_dir=out / "cache", progress=progress)
+                          cache_dir=out / "cache", progress=job.progress)
                 return {"summary": {k: v for k, v in s.items() if isinstance(v, (int, float, str))}}
 
-            stages.run(f"train-{kind}-seed{seed}", t_inputs, [run / "model.safetensors"], stage_train)
+            job.stages.run(f"train-{kind}-seed{seed}", t_inputs, [run / "model.safetensors"], stage_train)
             runs[(kind, seed)] = run
+    return runs
 
-    # 4. bundles
-    stride = cfg.extract_stride
-    bundle_dir = out / "bundles"
+
+def _extraction_stages(job: _Job, ds, runs: dict, gen_inputs: dict) -> tuple[dict[int, list[tuple[str, Path]]], Path]:
+    """OUT/bundles: per seed the backbone, action-only and RS-CL bundles (report row name,
+    path), and the ground-truth state reference."""
+    cfg, stride, bundle_dir = job.cfg, job.cfg.extract_stride, job.out / "bundles"
     named: dict[int, list[tuple[str, Path]]] = {}
     for seed in cfg.seeds:
         rows = [("pre-trained backbone", "backbone", runs[("action_only", seed)], "backbone"),
@@ -238,55 +268,54 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
                         "stride": stride, "data": gen_inputs}
 
             def stage_extract(run=run, layer=layer, path=path, title=title):
-                b = checkpoint_bundle(run, ds, layer=layer, stride=stride, progress=progress)
+                b = checkpoint_bundle(run, ds, layer=layer, stride=stride, progress=job.progress)
                 dataclasses.replace(b, meta={**b.meta, "name": title}).save(path)
 
-            stages.run(f"extract-{key}-seed{seed}", e_inputs, [path], stage_extract)
+            job.stages.run(f"extract-{key}-seed{seed}", e_inputs, [path], stage_extract)
             named[seed].append((title, path))
     proprio = bundle_dir / "proprio.npz"
 
     def stage_proprio():
-        reference_bundle(ds, "proprio", stride=stride, progress=progress).save(proprio)
+        reference_bundle(ds, "proprio", stride=stride, progress=job.progress).save(proprio)
 
-    stages.run("extract-proprio", {"stride": stride, "data": gen_inputs}, [proprio], stage_proprio)
+    job.stages.run("extract-proprio", {"stride": stride, "data": gen_inputs}, [proprio], stage_proprio)
+    return named, proprio
 
-    # 5. closed-loop evaluation (optional): both models on the identical initial states
-    evals: dict[str, dict] = {}
-    if cfg.eval_episodes > 0:
-        from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, write_eval
 
-        for (kind, seed), run in runs.items():
-            target = out / "eval" / f"{kind}-seed{seed}"
-            ev_inputs = {"weights": _file_digest(run / "model.safetensors"), "n": cfg.eval_episodes,
-                         "tasks": list(gen_args.tasks), "protocol": EVAL_PROTOCOL, "batch": BATCH}
+def _evaluation_stages(job: _Job, runs: dict, gen_args) -> dict[str, dict]:
+    """OUT/eval/<kind>-seed<s>: closed-loop success of every model on the identical initial
+    states; returns {kind: {seed: success rate, ci95, episodes}}."""
+    # lazy: the closed-loop evaluator (and its worker pool) is needed only with --evaluate
+    from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, write_eval
 
-            def stage_eval(run=run, target=target, seed=seed):
-                per_task = [evaluate(run, t, episodes=cfg.eval_episodes, seed=seed, workers=workers,
-                                     progress=progress) for t in gen_args.tasks]
-                for t, r in zip(gen_args.tasks, per_task):
-                    write_eval(target / t, r)
-                allr = summarize([e for r in per_task for e in r["per_episode"]],
-                                 task=gen_args.tasks[0], run=str(run))
-                write_eval(target, allr)
+    cfg, evals = job.cfg, {}
+    for (kind, seed), run in runs.items():
+        target = job.out / "eval" / f"{kind}-seed{seed}"
+        ev_inputs = {"weights": _file_digest(run / "model.safetensors"), "n": cfg.eval_episodes,
+                     "tasks": list(gen_args.tasks), "protocol": EVAL_PROTOCOL, "batch": BATCH}
 
-            stages.run(f"eval-{kind}-seed{seed}", ev_inputs, [target / "eval.json"], stage_eval)
-            res = json.loads((target / "eval.json").read_text())
-            evals.setdefault(kind, {})[seed] = {"success_rate": res["success_rate"], "ci95": res["ci95"],
-                                                "episodes": res["episodes"]}
+        def stage_eval(run=run, target=target, seed=seed):
+            per_task = [evaluate(run, t, episodes=cfg.eval_episodes, seed=seed, workers=job.workers,
+                                 progress=job.progress) for t in gen_args.tasks]
+            for t, r in zip(gen_args.tasks, per_task):
+                write_eval(target / t, r)
+            allr = summarize([e for r in per_task for e in r["per_episode"]],
+                             task=gen_args.tasks[0], run=str(run))
+            write_eval(target, allr)
 
-    # 6. analysis
-    from rsclviz.bundle import Bundle
+        job.stages.run(f"eval-{kind}-seed{seed}", ev_inputs, [target / "eval.json"], stage_eval)
+        res = json.loads((target / "eval.json").read_text())
+        evals.setdefault(kind, {})[seed] = {"success_rate": res["success_rate"], "ci95": res["ci95"],
+                                            "episodes": res["episodes"]}
+    return evals
 
-    from rsclviz.report import bundle_phases
 
-    protocol = Protocol(n_perm=cfg.n_perm, seed=cfg.seeds[0])
-    loaded = {seed: [Bundle.load(p) for _, p in named[seed]] + [Bundle.load(proprio)] for seed in cfg.seeds}
-    # task phases once for all bundles (they share the dataset's states): report, figures, viewer
-    flat = iter(bundle_phases([b for s in cfg.seeds for b in loaded[s]], protocol.n_phases))
-    phases = {s: [next(flat) for _ in loaded[s]] for s in cfg.seeds}
-    per_seed = {}
-    for seed in cfg.seeds:
-        per_seed[seed] = build_report(loaded[seed], protocol, phases=phases[seed])
+def _report(job: _Job, ds, runs: dict, bundles: dict[int, list[Bundle]], phases: dict[int, list],
+            protocol: Protocol, evals: dict[str, dict]) -> tuple[dict[int, dict], dict]:
+    """The report per seed and the written report (their mean over seeds, success rates and the
+    pipeline's provenance): OUT/report.json + report.md."""
+    cfg = job.cfg
+    per_seed = {seed: build_report(bundles[seed], protocol, phases=phases[seed]) for seed in cfg.seeds}
     report = per_seed[cfg.seeds[0]] if len(cfg.seeds) == 1 else aggregate_seeds(per_seed)
     titles = {"action_only": "action prediction only", "rscl": "RS-CL"}
     for row in report["representations"]:
@@ -296,34 +325,32 @@ def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
                 first = evals[kind][cfg.seeds[0]]
                 row["success"] = {"value": float(np.mean(rates)), "ci95": first["ci95"],
                                   "episodes": first["episodes"], "seeds": rates}
-    report["pipeline"] = {"config": asdict(cfg), "dataset": {"path": os.fspath(data),
-                          "episodes": ds.num_episodes, "frames": ds.num_frames, "stride": stride},
+    report["pipeline"] = {"config": asdict(cfg), "dataset": {"path": os.fspath(job.out / "data"),
+                          "episodes": ds.num_episodes, "frames": ds.num_frames, "stride": cfg.extract_stride},
                           "runs": {f"{k}-seed{s}": os.fspath(p) for (k, s), p in runs.items()}}
     for (kind, seed), run in runs.items():
         summ = run / "summary.json"
         if summ.is_file():
             report["pipeline"].setdefault("training", {})[f"{kind}-seed{seed}"] = json.loads(summ.read_text())
-    write_report(out, report)
-    first = loaded[cfg.seeds[0]]
-    report_figures(first, per_seed[cfg.seeds[0]], out, methods=cfg.projections, seed=cfg.seeds[0],
-                   phases=phases[cfg.seeds[0]])
+    write_report(job.out, report)
+    return per_seed, report
 
-    # 7. Rerun recording (the viewer), when available
-    from rsclviz.viz import require_rerun
 
+def _viewer(job: _Job, bundles: list[Bundle], ds, report: dict, n_phases: int, phases: list) -> None:
+    """OUT/viewer.rrd, the Rerun recording of the first seed; skipped (one line in the log)
+    without rerun-sdk, the optional `viewer` extra."""
     try:
         require_rerun("viewer.rrd")
     except RsclvizError as e:
-        log(f"[skip] {e}")
-    else:
-        from rsclviz.viz import viewer
+        job.log(f"[skip] {e}")
+        return
+    from rsclviz.viz import viewer  # lazy: it imports rerun-sdk, which may be missing
 
-        rrd = out / "viewer.rrd"
-        view = viewer.prepare(first, dataset=ds, report=per_seed[cfg.seeds[0]], seed=cfg.seeds[0],
-                              n_phases=protocol.n_phases, phases=phases[cfg.seeds[0]])
-        viewer.save_recording(view, rrd)
-        log(f"[ok]   viewer: {rrd}")
-    return report
+    rrd = job.out / "viewer.rrd"
+    view = viewer.prepare(bundles, dataset=ds, report=report, seed=job.cfg.seeds[0],
+                          n_phases=n_phases, phases=phases)
+    viewer.save_recording(view, rrd)
+    job.log(f"[ok]   viewer: {rrd}")
 
 
 def aggregate_seeds(per_seed: dict[int, dict]) -> dict:
