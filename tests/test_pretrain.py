@@ -110,9 +110,7 @@ def test_grounding_backbone_learns_object_positions_and_keeps_its_head(tmp_path)
     assert p.shape == (2, LABEL_DIM) and torch.isfinite(p).all()
 
 
-def test_objective_and_dataset_errors(tmp_path):
-    from test_train_fixtures import make_dataset
-
+def test_objective_and_dataset_errors(tmp_path, make_dataset):
     from rsclviz.train.pretrain import pretrain_backbone
 
     data = make_dataset(tmp_path / "synthetic")
