@@ -19,6 +19,9 @@ import os
 from pathlib import Path
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import refuse_pickle
+from rsclviz.lerobot_policy import find_lerobot_checkpoint
+from rsclviz.train.checkpoint import FORMAT
 
 SUPPORTED = ("supported checkpoints: an rsclviz run or checkpoint directory, a LeRobot policy "
              "directory (config.json + model.safetensors + policy_preprocessor.json, or a "
@@ -39,9 +42,6 @@ def checkpoint_kind(path: str | os.PathLike) -> str | None:
     """"rsclviz", "lerobot", or None for a path that is not a directory (a bundle file, say).
 
     A directory that is neither raises RsclvizError naming what it looks like and what to do."""
-    from rsclviz.lerobot_policy import find_lerobot_checkpoint
-    from rsclviz.io import refuse_pickle
-    from rsclviz.train.checkpoint import FORMAT
 
     p = Path(path)
     refuse_pickle(p)

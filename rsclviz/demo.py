@@ -19,7 +19,15 @@ import json
 import os
 from pathlib import Path
 
+from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
+from rsclviz.extract import reference_bundle
+from rsclviz.io import check_output_dir
+from rsclviz.report import Protocol, build_report, bundle_phases, write_report
+from rsclviz.sim.generate import generate
+from rsclviz.sim.plan import make_args
+from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_choice, check_int
+from rsclviz.viz.figures import report_figures
 
 
 def _dataset_matches(path: Path, args_json: dict) -> bool:
@@ -37,15 +45,6 @@ def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, st
              seed: int = 0, image_size: int = 96, n_perm: int = 200, progress: bool = True,
              projections: tuple[str, ...] = ("tsne",)) -> dict:
     """Run the demo job (see module doc); returns the report dict."""
-    from rsclviz.datasets.reader import open_dataset
-    from rsclviz.extract import reference_bundle
-    from rsclviz.report import Protocol, build_report, write_report
-    from rsclviz.sim.generate import generate
-    from rsclviz.sim.plan import make_args
-
-    from rsclviz.io import check_output_dir
-    from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_choice, check_int
-
     out = Path(out)
     # every value first: a bad one never costs the generation
     check_int("stride", stride, 1)
@@ -69,15 +68,11 @@ def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, st
         b = reference_bundle(ds, kind, stride=stride, progress=progress)
         b.save(out / "bundles" / f"{kind}.npz")
         bundles.append(b)
-    from rsclviz.report import bundle_phases
-
     protocol = Protocol(n_perm=n_perm, seed=seed)
     phases = bundle_phases(bundles, protocol.n_phases)  # once, for the report and the figures
     report = build_report(bundles, protocol, phases=phases)
     report["dataset"] = {"path": os.fspath(data), "episodes": ds.num_episodes,
                          "frames": ds.num_frames, "stride": stride, "generate_args": args.to_json()}
     write_report(out, report)
-    from rsclviz.viz.figures import report_figures
-
     report_figures(bundles, report, out, methods=projections, seed=seed, phases=phases)
     return report

@@ -30,13 +30,28 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import torch
 
+from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
+from rsclviz.io import atomic_path, check_output_file, write_json
+from rsclviz.policy import load_policy
+from rsclviz.progress import make_progress
+from rsclviz.sim.env import TaskEnv
+from rsclviz.sim.model import CAMERAS
+from rsclviz.sim.plan import episode_variant
+from rsclviz.sim.rollout import FEATURE_NAMES
+from rsclviz.sim.scenes import FAMILIES
+from rsclviz.sim.tasks import TASK_NAMES
+from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_int
+from rsclviz.viz import require_rerun
 
 EVAL_STREAM = 7_919  # an entropy word of the evaluation seed stream (the generator uses none)
 HELD_OUT_BASE = 10 ** 12  # held-out variants start here; generated ones are < seed * 1e6 + E
@@ -67,8 +82,6 @@ def wilson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, flo
 
 def _check_request(task: str, episodes: int) -> None:
     """One-line errors for an unknown task or a non-positive episode count."""
-    from rsclviz.sim.tasks import TASK_NAMES
-
     if task not in TASK_NAMES:
         raise RsclvizError(f"--task: unknown task {task!r} (choose from {', '.join(TASK_NAMES)})")
     if episodes < 1:
@@ -78,8 +91,6 @@ def _check_request(task: str, episodes: int) -> None:
 def eval_episodes(task: str, episodes: int, families: tuple[int, ...], seed: int = 0,
                   held_out: bool = False) -> list[EvalEpisode]:
     """The evaluation episodes (see module doc); identical for every checkpoint."""
-    from rsclviz.sim.plan import episode_variant
-
     _check_request(task, episodes)
     out = []
     for i in range(episodes):
@@ -94,8 +105,6 @@ def dataset_episodes(data: str | os.PathLike, task: str, episodes: int, families
     """The initial states (seed, scene family, variant) of the first `episodes` episodes of `task`
     in a generated dataset whose family is in `families` (all of them when there are fewer);
     `held_out` swaps each scene variant for one the generator never uses (same physics)."""
-    from rsclviz.datasets.reader import open_dataset
-
     _check_request(task, episodes)
     ds = open_dataset(data)
     out: list[EvalEpisode] = []
@@ -151,9 +160,6 @@ def rollout_batch(policy: BatchPolicy, eps: Sequence[EvalEpisode], image_size: i
     """Run episodes in lockstep: at each round every unfinished episode renders its cameras, one
     policy call returns all their chunks, and each episode executes its chunk (stopping at success
     or its time limit). Returns one result per episode, as `rollout`."""
-    from rsclviz.sim.env import TaskEnv
-    from rsclviz.sim.model import CAMERAS
-
     cams = tuple(cameras or CAMERAS)
     envs: list[TaskEnv] = []
     try:
@@ -211,10 +217,6 @@ def noise_seed(seed: int, key: tuple[int, int]) -> int:
 def checkpoint_policy(run: str | os.PathLike, execute: int = 16, seed: int = 0) -> BatchPolicy:
     """A `BatchPolicy` from a trained rsclviz checkpoint: one batched forward pass per call,
     noise from each request's key, the first `execute` actions of each chunk."""
-    import torch
-
-    from rsclviz.policy import load_policy
-
     pol = load_policy(run)
     cams = list(pol.backbone.cameras)
     horizon, adim = pol.config.horizon, pol.vla.action_dim
@@ -244,8 +246,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(run: str, execute: int, seed: int, record: bool = False) -> None:
-    import torch
-
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
     _WORKER["policy"] = batched(zero_policy) if run == "zero" else checkpoint_policy(run, execute, seed)
@@ -274,19 +274,12 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
     Episodes run in fixed consecutive groups of `batch` (stepped in lockstep, policy calls
     batched), whatever the number of workers: batched float32 products differ from unbatched
     ones in the last bits, so outcomes are a function of (episodes, batch) only."""
-    from rsclviz.progress import make_progress
-    from rsclviz.validate import MAX_WORKERS, check_int
-
     check_int("workers", workers, 1, MAX_WORKERS)
     check_int("batch", batch, 1, MAX_BATCH)
     check_int("episodes", episodes, 1, MAX_EPISODES)
     if record_rrd is not None:
-        from rsclviz.io import check_output_file
-
         check_output_file(record_rrd)
     if run != "zero":
-        from rsclviz.policy import load_policy
-
         pol = load_policy(run)  # fail fast on a bad checkpoint, and learn its camera size
         size = image_size or _trained_image_size(pol.info)
     else:
@@ -297,8 +290,6 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         raise RsclvizError(f"--batch must be >= 1, got {batch}")
     if seed < 0:
         raise RsclvizError(f"--seed must be >= 0, got {seed}")
-    from rsclviz.validate import MAX_SEED
-
     if seed > MAX_SEED:
         raise RsclvizError(f"--seed must be <= {MAX_SEED} (the limit), got {seed}")
     if states_from is None:
@@ -308,8 +299,6 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
     jobs = [(specs[i:i + batch], size) for i in range(0, len(specs), batch)]
     record = record_rrd is not None
     if record:
-        from rsclviz.viz import require_rerun
-
         require_rerun("--record-rrd")  # before any rollout
     results: list[dict[str, Any]] = []
 
@@ -328,9 +317,6 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
     else:
         # an executor (not mp.Pool): a worker that dies raises BrokenProcessPool instead of
         # being respawned forever (e.g. when the calling script cannot be re-imported by spawn)
-        from concurrent.futures import ProcessPoolExecutor
-        from concurrent.futures.process import BrokenProcessPool
-
         try:
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                      initargs=(str(run), execute, seed, record)) as pool:
@@ -350,8 +336,6 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
 def _trained_image_size(info: dict) -> int:
     """The camera resolution of the training dataset (96 when it cannot be read)."""
     try:
-        from rsclviz.datasets.reader import open_dataset
-
         ds = open_dataset(info["dataset"]["path"])
         return int(ds.camera_resolution(ds.cameras[0])[0])
     except (KeyError, IndexError, RsclvizError):
@@ -360,8 +344,6 @@ def _trained_image_size(info: dict) -> int:
 
 def summarize(results: list[dict[str, Any]], **protocol: Any) -> dict[str, Any]:
     """eval.json content from per-episode results."""
-    from rsclviz.sim.scenes import FAMILIES
-
     n = len(results)
     k = sum(r["success"] for r in results)
     per_family = {}
@@ -379,8 +361,6 @@ def summarize(results: list[dict[str, Any]], **protocol: Any) -> dict[str, Any]:
 
 
 def write_eval(out: str | os.PathLike, result: dict[str, Any]) -> Path:
-    from rsclviz.io import write_json
-
     path = Path(out) / "eval.json"
     write_json(path, result)
     return path
@@ -393,10 +373,9 @@ def save_rollouts_rrd(results: list[dict[str, Any]], path: str | os.PathLike) ->
     frames at every re-plan), `/rollouts/ep_i/state/<dim>` and `/rollouts/ep_i/action/<dim>`
     (Scalars), `/rollouts/ep_i/info` (task, scene, success) — all bulk-logged with send_columns.
     """
+    # lazy: rerun-sdk is the optional `viewer` extra (require_rerun checked it before any rollout)
     import rerun as rr
 
-    from rsclviz.io import atomic_path
-    from rsclviz.sim.rollout import FEATURE_NAMES
     from rsclviz.viz.viewer import _jpeg  # the viewer's JPEG encoder (Pillow)
 
     path = Path(path)

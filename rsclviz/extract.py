@@ -22,14 +22,22 @@ a forward hook on any `torch.nn.Module` by dotted name (see README for GR00T / L
 
 from __future__ import annotations
 
+import difflib
 import os
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+import torch
 
 from rsclviz.bundle import Bundle
+from rsclviz.checkpoints import checkpoint_kind
 from rsclviz.errors import RsclvizError
 from rsclviz.io import file_sha256
+from rsclviz.lerobot_policy import lerobot_bundle
+from rsclviz.policy import load_policy
+from rsclviz.progress import track
+from rsclviz.validate import check_int
 
 REFERENCES = ("proprio", "pixels")
 LAYERS = ("adapter", "backbone", "summary", "projector")
@@ -51,8 +59,6 @@ def strided_episodes(dataset, stride: int, episodes: Iterable[int] | None = None
     """(episode index, sample rows, its Episode with only those frames loaded) for every selected
     episode (default: all), rows = every `stride`-th frame: the loop each extraction shares.
     `load`: `Dataset.load_episode` keywords (images, cameras)."""
-    from rsclviz.progress import track
-
     eps = list(dataset.episode_indices if episodes is None else episodes)
     for i in track(eps, label, enabled=progress):
         rows = np.arange(0, dataset.episode_length(i), stride)
@@ -138,8 +144,6 @@ def _batch_size(batch) -> int | None:
     """The number of samples in a batch when it can be read off: a tensor/array's first dim, or
     the first dim shared by all tensors/arrays among a dict's values; None otherwise (e.g. an
     observation dict whose action chunk is longer than its one-frame video)."""
-    import torch
-
     if isinstance(batch, (torch.Tensor, np.ndarray)):
         return int(batch.shape[0]) if batch.ndim else None
     if isinstance(batch, dict):
@@ -152,8 +156,6 @@ def _batch_size(batch) -> int | None:
 def require_module(module, layer_name: str):
     """The submodule `layer_name` of `module`; RsclvizError naming the closest submodule names
     when there is none."""
-    import difflib
-
     names = dict(module.named_modules())
     if not layer_name or layer_name not in names:
         close = difflib.get_close_matches(layer_name, [n for n in names if n], n=5, cutoff=0.4)
@@ -183,8 +185,6 @@ def capture(module, layer_name: str, batches, run=None, layout="batch-first", ar
     Returns the per-batch tensors concatenated along the batch dim (a torch.Tensor, on the CPU).
     A name that does not exist fails with the closest existing names.
     """
-    import torch
-
     target = require_module(module, layer_name)
     if not callable(layout) and layout not in LAYOUTS:
         raise RsclvizError(f"layout must be one of {LAYOUTS} or a callable, got {layout!r}")
@@ -307,12 +307,6 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     Returns a bundle with embeddings [N, d] (see module doc for layer/pool), states, episode,
     frame, scene, task, group and provenance (checkpoint hash, layer, pooling, dataset, stride).
     """
-    from pathlib import Path
-
-    import torch
-
-    from rsclviz.policy import load_policy
-
     if layer not in LAYERS:
         raise RsclvizError(f"--layer must be one of {LAYERS}, got {layer!r}")
     if pool not in POOLS:
@@ -365,16 +359,11 @@ def extract_checkpoint(path, dataset, layer: str | None = None, layout: str | No
     rsclviz checkpoints: `checkpoint_bundle` (layer one of LAYERS, default adapter); LeRobot
     policies: `rsclviz.lerobot_policy.lerobot_bundle` (layer a module name, default per policy
     type; `layout` only applies there)."""
-    from rsclviz.checkpoints import checkpoint_kind
-    from rsclviz.validate import check_int
-
     if batch_size is not None:
         check_int("batch_size", batch_size, 1, MAX_BATCH)
     check_int("stride", stride, 1)
     kind = checkpoint_kind(path)
     if kind == "lerobot":
-        from rsclviz.lerobot_policy import lerobot_bundle
-
         return lerobot_bundle(path, dataset, layer=layer, layout=layout, pool=pool, stride=stride,
                               episodes=episodes, batch_size=batch_size or 32, progress=progress)
     if kind != "rsclviz":

@@ -292,6 +292,8 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
     """
     import torch
 
+    # lazy: rsclviz.extract imports this module (extract_checkpoint dispatches here) and
+    # checkpoint_kind needs only find_lerobot_checkpoint, without torch
     from rsclviz.extract import SampleRows, _pool, capture, require_module
     from rsclviz.progress import track
 

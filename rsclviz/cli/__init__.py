@@ -1,5 +1,9 @@
 """Command-line entry point. Commands are thin: parse, call the library, print.
 
+Each command imports the library inside its function (lazy on purpose, like the imports of
+optional extras elsewhere): `rsclviz --help` and the light commands start without loading torch,
+MuJoCo, matplotlib or rerun-sdk.
+
 Bad input (`RsclvizError`) is reported as one line on stderr with exit status 2; no traceback
 (set RSCLVIZ_DEBUG=1 to see one).
 """

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rsclviz.metrics.neighbors import knn_graph
+from rsclviz.metrics.phase import phase_labels
 
 
 @dataclass(frozen=True)
@@ -127,8 +128,6 @@ def phase_accuracy(bundle, k: int = 5, n_phases: int = 32, metric: str = "euclid
     """Task-phase KNN accuracy of a `Bundle`: DTW phase labels from its states, neighbours from
     other episodes of the same group. phases: the bundle's `PhaseLabels` when already computed
     (`rsclviz.report.bundle_phases`), else they are computed here."""
-    from rsclviz.metrics.phase import phase_labels
-
     groups = bundle.groups
     if phases is None:
         phases = phase_labels(bundle.states, bundle.episode, groups, n_phases)

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rsclviz.metrics.dtw import cdist_dtw, dtw_path
+
 
 @dataclass(frozen=True)
 class PhaseLabels:
@@ -49,8 +51,6 @@ def _episode_rows(episode: np.ndarray) -> dict:
 
 def medoid(series: list[np.ndarray]) -> int:
     """Index of the series with the smallest summed DTW distance to the others (first on ties)."""
-    from rsclviz.metrics.dtw import cdist_dtw
-
     if len(series) == 1:
         return 0
     return int(np.argmin(cdist_dtw(series).sum(axis=1)))
@@ -58,8 +58,6 @@ def medoid(series: list[np.ndarray]) -> int:
 
 def align_progress(series: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Progress [T] in [0, 1] of each timestep of `series` [T, s] along `reference` [T_ref, s]."""
-    from rsclviz.metrics.dtw import dtw_path
-
     t_ref = len(reference)
     if t_ref == 1:
         return np.zeros(len(series))

@@ -78,6 +78,7 @@ class TaskEnv:
         self.ik = DlsIK(self.model)
         self.view = None
         if render:
+            # lazy: physics-only environments (IK checks, experts) never load the renderer / EGL
             from rsclviz.sim.scene_view import SceneView
 
             self.view = SceneView(task, self.layout, family, variant, image_size=image_size,

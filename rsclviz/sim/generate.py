@@ -24,11 +24,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
+from rsclviz.datasets.lerobot_v3 import write_dataset
+from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
+from rsclviz.progress import make_progress
 from rsclviz.sim import staging
 from rsclviz.sim.plan import GenerateArgs, ReplaySpec, plan_generation, plan_replay
 from rsclviz.sim.rollout import (FEATURE_DOCS, FEATURE_NAMES, FPS, ROBOT_TYPE, EpisodeSpec,
-                                 check_replayable)
+                                 check_replayable, generate_episode, replay_episode)
 from rsclviz.sim.scenes import FAMILIES
 from rsclviz.sim.tasks import TASKS
 
@@ -87,8 +90,6 @@ def generate(out: str | os.PathLike, args: GenerateArgs, *, workers: int = 2, pr
         ok[1] += 1
         result.frames += int(meta["length"])
 
-    from rsclviz.datasets.lerobot_v3 import write_dataset
-
     t2 = time.perf_counter()
     write_dataset(out, staging.StagedEpisodes(stage, len(specs)), fps=FPS, robot_type=ROBOT_TYPE,
                   feature_names=FEATURE_NAMES, dataset_meta=dataset_meta(args), progress=progress,
@@ -116,8 +117,6 @@ def dataset_meta(args: GenerateArgs) -> dict[str, Any]:
 
 
 def _replay_specs(out: Path, args: GenerateArgs) -> list[ReplaySpec]:
-    from rsclviz.datasets.reader import open_dataset
-
     src = Path(args.replay_from)
     if src.resolve() == out.resolve():
         raise RsclvizError(f"{out}: --out must differ from --replay-from")
@@ -187,14 +186,10 @@ def work(job: tuple[EpisodeSpec | ReplaySpec, str]) -> tuple[int, bool]:
     """Make one episode and stage it (runs in a worker process); returns (index, success)."""
     spec, stage = job
     if isinstance(spec, ReplaySpec):
-        from rsclviz.sim.rollout import replay_episode
-
         source = _open_source(spec.source).load_episode(spec.source_index, images=False)
         ep = replay_episode(source, index=spec.index, family=spec.family, variant=spec.variant,
                             image_size=spec.image_size, cameras=spec.cameras, source_name=spec.source)
     else:
-        from rsclviz.sim.rollout import generate_episode
-
         ep = generate_episode(spec)
     staging.save_episode(Path(stage), ep)
     return ep.index, bool(ep.meta["success"])
@@ -205,8 +200,6 @@ _SOURCES: dict[str, Any] = {}
 
 def _open_source(path: str) -> Any:
     if path not in _SOURCES:
-        from rsclviz.datasets.reader import open_dataset
-
         _SOURCES[path] = open_dataset(path)
     return _SOURCES[path]
 
@@ -242,8 +235,6 @@ def _bar(enabled: bool, total: int, already: int) -> Iterator[Any]:
     if not enabled:
         yield note
         return
-    from rsclviz.progress import make_progress
-
     with make_progress() as bar:
         task = bar.add_task("simulating + rendering", total=total, completed=already,
                             info=f"{already} resumed" if already else "")

@@ -26,6 +26,7 @@ import torch
 
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_dir, file_sha256, one_line, update_hash
+from rsclviz.progress import track
 
 FORMAT = 1
 TOKENS, ROWS, META = "tokens.npy", "rows.npy", "meta.json"
@@ -115,8 +116,6 @@ class FeatureCache:
     @staticmethod
     def build(ds, backbone, path: Path, key: str, batch: int = 128, progress: bool = False) -> None:
         """Encode every frame (all cameras in the backbone's order) and write the cache atomically."""
-        from rsclviz.progress import track
-
         cams = list(backbone.cameras)
         missing = [c for c in cams if c not in ds.cameras]
         if missing:

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from rsclviz.errors import RsclvizError
+from rsclviz.io import atomic_path
+from rsclviz.viz.projection import project
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -69,8 +71,6 @@ def require_figure_dependencies(methods: tuple[str, ...]) -> None:
 
 def _save(fig, path: Path) -> list[Path]:
     """Save PNG and PDF next to each other atomically; returns both paths."""
-    from rsclviz.io import atomic_path
-
     out = []
     for ext in (".png", ".pdf"):
         target = path.with_suffix(ext)
@@ -190,8 +190,6 @@ def report_figures(bundles: list, report: dict, out_dir: str | os.PathLike,
     Projections come from `rsclviz.viz.projection.project` (seeded, cached on disk). phases:
     each bundle's `PhaseLabels`, the ones the report used (`rsclviz.report.bundle_phases`).
     """
-    from rsclviz.viz.projection import project
-
     out = Path(out_dir)
     paths = measures_figure(report, out / "measures")
     if not methods:
