@@ -52,6 +52,7 @@ from rsclviz.sim.scenes import FAMILIES
 from rsclviz.sim.tasks import TASK_NAMES
 from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_int
 from rsclviz.viz import require_rerun
+from rsclviz.viz.viewer_data import encode_jpeg
 
 EVAL_STREAM = 7_919  # an entropy word of the evaluation seed stream (the generator uses none)
 HELD_OUT_BASE = 10 ** 12  # held-out variants start here; generated ones are < seed * 1e6 + E
@@ -376,8 +377,6 @@ def save_rollouts_rrd(results: list[dict[str, Any]], path: str | os.PathLike) ->
     # lazy: rerun-sdk is the optional `viewer` extra (require_rerun checked it before any rollout)
     import rerun as rr
 
-    from rsclviz.viz.viewer import _jpeg  # the viewer's JPEG encoder (Pillow)
-
     path = Path(path)
     if path.suffix != ".rrd":
         raise RsclvizError(f"{path}: the recording file must end in .rrd")
@@ -405,7 +404,7 @@ def save_rollouts_rrd(results: list[dict[str, Any]], path: str | os.PathLike) ->
                 for cam in (traj["frames"][0] if traj["frames"] else {}):
                     rec.log(f"{base}/camera/{cam}", rr.EncodedImage.from_fields(media_type="image/jpeg"),
                             static=True)
-                    blobs = _jpeg(np.stack([f[cam] for f in traj["frames"]]), 80)
+                    blobs = encode_jpeg(np.stack([f[cam] for f in traj["frames"]]), 80)
                     rec.send_columns(f"{base}/camera/{cam}", indexes=[rr.TimeColumn("step", sequence=replan)],
                                      columns=rr.EncodedImage.columns(blob=blobs))
                 rec.log(f"{base}/info", rr.TextDocument(

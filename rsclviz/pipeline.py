@@ -38,6 +38,8 @@ from rsclviz.train.trainer import train
 from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_choice, check_int
 from rsclviz.viz import require_rerun
 from rsclviz.viz.figures import report_figures
+from rsclviz.viz.viewer import save_recording
+from rsclviz.viz.viewer_data import prepare
 
 PRESETS = ("quick", "paper")
 
@@ -344,12 +346,10 @@ def _viewer(job: _Job, bundles: list[Bundle], ds, report: dict, n_phases: int, p
     except RsclvizError as e:
         job.log(f"[skip] {e}")
         return
-    from rsclviz.viz import viewer  # lazy: it imports rerun-sdk, which may be missing
-
     rrd = job.out / "viewer.rrd"
-    view = viewer.prepare(bundles, dataset=ds, report=report, seed=job.cfg.seeds[0],
-                          n_phases=n_phases, phases=phases)
-    viewer.save_recording(view, rrd)
+    view = prepare(bundles, dataset=ds, report=report, seed=job.cfg.seeds[0], n_phases=n_phases,
+                   phases=phases)
+    save_recording(view, rrd)
     job.log(f"[ok]   viewer: {rrd}")
 
 
