@@ -26,6 +26,7 @@ import numpy as np
 from rsclviz.bundle import Bundle
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
+from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, write_eval
 from rsclviz.extract import checkpoint_bundle, reference_bundle
 from rsclviz.io import check_output_dir, file_sha256, write_json
 from rsclviz.model.backbone import BackboneConfig
@@ -287,9 +288,6 @@ def _extraction_stages(job: _Job, ds, runs: dict, gen_inputs: dict) -> tuple[dic
 def _evaluation_stages(job: _Job, runs: dict, gen_args) -> dict[str, dict]:
     """OUT/eval/<kind>-seed<s>: closed-loop success of every model on the identical initial
     states; returns {kind: {seed: success rate, ci95, episodes}}."""
-    # lazy: the closed-loop evaluator (and its worker pool) is needed only with --evaluate
-    from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, write_eval
-
     cfg, evals = job.cfg, {}
     for (kind, seed), run in runs.items():
         target = job.out / "eval" / f"{kind}-seed{seed}"

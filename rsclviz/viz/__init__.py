@@ -1,10 +1,12 @@
 """Visualisation: projections of embeddings (`rsclviz.viz.projection`) and the interactive Rerun
-viewer (`rsclviz.viz.viewer`, imported lazily: it loads rerun-sdk, an optional extra).
+viewer (`rsclviz.viz.viewer_data` what it shows, `rsclviz.viz.viewer` the Rerun transport: its
+functions import rerun-sdk, an optional extra, when they run).
 
     from rsclviz.viz import project
     xyz = project(bundle.embeddings, method="pca", dim=3)
 """
 
+from rsclviz.errors import RsclvizError
 from rsclviz.viz.projection import cache_dir, project
 
 __all__ = ["project", "cache_dir", "require_rerun", "MIN_RERUN"]
@@ -16,8 +18,6 @@ MIN_RERUN = (0, 24)
 
 def require_rerun(what: str = "the viewer") -> None:
     """RsclvizError (one line, what to install) when rerun-sdk is missing or older than 0.24."""
-    from rsclviz.errors import RsclvizError
-
     try:
         import rerun
     except ImportError:

@@ -36,11 +36,12 @@ import numpy as np
 
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_path
+from rsclviz.viz.serve import exposure_warning, start_server, tunnel_hint
 from rsclviz.viz.viewer_data import COLOURING_TITLES, TAB10, ViewData
 from rsclviz.viz.viewer_data import load_report, prepare  # noqa: F401 (re-exported: the viewer's API)
 
-# rerun-sdk (the optional `viewer` extra) is imported inside the functions that send: this
-# module, and `prepare` through it, load without it
+# rerun-sdk (the optional `viewer` extra), and rerun_compat which imports it, are imported inside
+# the functions that send: this module, and `prepare` through it, load without it
 
 APP_ID = "rsclviz_view"
 GREY = (125, 125, 130)
@@ -211,7 +212,6 @@ def serve_recording(data: ViewData, grpc_port: int = 9876, web_port: int = 9090,
     from urllib.parse import quote
 
     from rsclviz.viz.rerun_compat import connect_grpc
-    from rsclviz.viz.serve import exposure_warning, start_server, tunnel_hint
 
     server = start_server(grpc_port, web_port, bind, server_memory_limit=server_memory_limit)
     try:
