@@ -40,8 +40,6 @@ def _kind(p: Path) -> str:
 def _check_parent(p: Path) -> None:
     """The nearest existing ancestor of `p` must be a writable directory (folders below it are
     created by the writer)."""
-    from rsclviz.errors import RsclvizError
-
     q = p.parent
     while not q.exists() and not q.is_symlink() and q != q.parent:
         q = q.parent
@@ -55,8 +53,6 @@ def check_output_file(path: str | os.PathLike) -> None:
     """Refuse an output path that exists and is not a regular file (a directory, a symlink, a
     device, a FIFO): outputs replace only regular files; a new path must lie in (or below) a
     writable directory. Raises RsclvizError."""
-    from rsclviz.errors import RsclvizError
-
     p = Path(path)
     if p.is_symlink() or (p.exists() and not p.is_file()):
         raise RsclvizError(f"{p}: the output exists and is {_kind(p)}; refusing to replace it")
@@ -66,8 +62,6 @@ def check_output_file(path: str | os.PathLike) -> None:
 def check_output_dir(path: str | os.PathLike) -> None:
     """Refuse an output directory that exists and is not a directory (a file, a symlink, a device)
     or that cannot be created (under a file, in an unwritable place). Raises RsclvizError."""
-    from rsclviz.errors import RsclvizError
-
     p = Path(path)
     if p.is_symlink() or (p.exists() and not p.is_dir()):
         raise RsclvizError(f"{p}: the output directory exists and is {'a symlink' if p.is_symlink() else 'not a directory'}")
@@ -90,8 +84,6 @@ def _first_missing(p: Path) -> Path:
 def _safe_replace(src: Path, dst: Path) -> None:
     """os.replace that refuses, at the moment of the rename, a target that is not a regular
     file (it may have appeared after the first check)."""
-    from rsclviz.errors import RsclvizError
-
     try:
         st = os.lstat(dst)
     except FileNotFoundError:
@@ -218,10 +210,6 @@ def staged_outputs(out_dir: str | os.PathLike) -> Iterator[Path]:
     directory tree: one filesystem). Every target is checked before anything moves: an existing
     target or parent that is not a regular file / directory is refused (RsclvizError). On any
     exception nothing reaches `out_dir`, and an `out_dir` this call created is removed again."""
-    import shutil
-
-    from rsclviz.errors import RsclvizError
-
     out = Path(out_dir)
     check_output_dir(out)
     created = not out.exists()
@@ -285,8 +273,6 @@ def _npy_header(f, where: str) -> tuple[tuple[int, ...], Any, int]:
     import numpy as np
     from numpy.lib import format as npf
 
-    from rsclviz.errors import RsclvizError
-
     try:
         version = npf.read_magic(f)
         if version == (1, 0):
@@ -337,8 +323,6 @@ def _npy_header_3_0(f) -> tuple[tuple[int, ...], Any]:
 
 
 def _check_declared(where: str, shape, dtype, nbytes: int, available: int | None) -> None:
-    from rsclviz.errors import RsclvizError
-
     if available is not None and nbytes > available:
         raise RsclvizError(f"{where}: truncated or corrupt: its header declares shape {shape} "
                            f"{dtype} ({_size(nbytes)}) but only {_size(max(available, 0))} of "
@@ -359,8 +343,6 @@ def _file_kind(path: Path, head: bytes) -> str:
 
 
 def _not_an_array_file(path: Path, head: bytes, hint: str) -> "Exception":
-    from rsclviz.errors import RsclvizError
-
     if not head:
         return RsclvizError(f"{path}: empty file, not an .npy or .npz array file{hint}")
     if head[:1] == b"\x80":
@@ -374,8 +356,6 @@ def read_npy(path: str | os.PathLike, hint: str = ""):
     `array_bytes_limit()`) before anything is allocated. Any problem raises RsclvizError naming
     the file; `hint` is appended to messages (e.g. " (--states)")."""
     import numpy as np
-
-    from rsclviz.errors import RsclvizError
 
     path = Path(path)
     head = _open_head(path, hint)
@@ -408,8 +388,6 @@ def read_npz(path: str | os.PathLike, hint: str = "") -> dict[str, Any]:
     import zlib
 
     import numpy as np
-
-    from rsclviz.errors import RsclvizError
 
     path = Path(path)
     head = _open_head(path, hint)
@@ -467,8 +445,6 @@ def read_npz(path: str | os.PathLike, hint: str = "") -> dict[str, Any]:
 
 
 def _open_head(path: Path, hint: str) -> bytes:
-    from rsclviz.errors import RsclvizError
-
     if not path.exists():
         raise RsclvizError(f"{path}: no such file{hint}")
     if not path.is_file():

@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 from PIL import Image
 
+from rsclviz.datasets.layout import inside_root
 from rsclviz.errors import RsclvizError
 from rsclviz.io import one_line
 
@@ -41,8 +42,6 @@ def decode_image(data: bytes | None, path: str | None, root: Path, where: str) -
     if data is None and not path:
         raise RsclvizError(f"{where}: image has neither bytes nor path")
     if data is None:  # a file next to the data: it must stay inside the dataset
-        from rsclviz.datasets.layout import inside_root
-
         file = inside_root(root, str(path), f"{where}: image path")
     try:
         img = Image.open(io.BytesIO(data) if data is not None else file)

@@ -26,6 +26,7 @@ import torch
 
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_dir, atomic_path, load_tensors, one_line, read_json, save_tensors, write_json
+from rsclviz.model.config import TrainConfig
 
 FORMAT = 1
 MODEL, CONFIG, OPTIM, OPTIM_META, TRAINER = ("model.safetensors", "config.json", "optimizer.safetensors",
@@ -37,8 +38,6 @@ def read_config(path: Path) -> tuple[dict, Any]:
 
     Every part the loaders use is checked: "format", "config" (a TrainConfig), "model"
     (state_dim, action_dim, d_cond: positive integers) and "backbone" (path, fingerprint)."""
-    from rsclviz.model.config import TrainConfig
-
     info = read_json(path, dict)
     if info.get("format") != FORMAT or "config" not in info or "model" not in info:
         raise RsclvizError(f"{path}: not an rsclviz training config")

@@ -36,7 +36,7 @@ from typing import Any, Callable
 import numpy as np
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import atomic_path
+from rsclviz.io import atomic_path, read_npy
 
 METHODS = ("pca", "umap", "tsne")
 DIMS = (2, 3)
@@ -162,9 +162,6 @@ def _read_cache(path: Path, n: int, dim: int) -> np.ndarray | None:
 def _load(path: Path) -> np.ndarray | None:
     if not path.is_file():
         return None
-    from rsclviz.errors import RsclvizError
-    from rsclviz.io import read_npy
-
     try:  # sizes bounded before reading: a damaged cache file is a miss, never a MemoryError
         return read_npy(path)
     except RsclvizError:
