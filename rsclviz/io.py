@@ -108,8 +108,6 @@ def clean_stale_temps(directory: str | os.PathLike, name: str) -> list[Path]:
     """Remove `.NAME.PID-HOST.*` temporaries in `directory` whose writer (this host, PID) is no
     longer alive; returns what was removed. Temporaries of live processes (or another host)
     and names of any other shape are left alone."""
-    import shutil
-
     d = Path(directory)
     removed: list[Path] = []
     if not d.is_dir():
@@ -179,8 +177,6 @@ def removed_on_failure(out_dir: str | os.PathLike, keep: tuple[type[BaseExceptio
     raises, every entry the body added to `out_dir` is removed again (and `out_dir` itself when
     the body created it), so the corrected rerun starts clean. Exceptions in `keep` (an
     interruption, whose partial work a rerun resumes) leave everything in place."""
-    import shutil
-
     out = Path(out_dir)
     check_output_dir(out)
     existed = out.is_dir()

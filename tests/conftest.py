@@ -68,6 +68,12 @@ def _backbone(root: Path, data: Path, steps: int = 3) -> Path:
 
 
 @pytest.fixture(scope="session")
+def make_episode():
+    """make_episode(i, length=40, size=32, seed=0) -> the synthetic Episode i of make_dataset."""
+    return _episode
+
+
+@pytest.fixture(scope="session")
 def make_dataset():
     """make_dataset(root, episodes=2, length=40, size=32, seed=0) -> root: `episodes` synthetic
     episodes (cameras front + wrist, 10-d state, 7-d action, two tasks, two families)."""

@@ -18,11 +18,10 @@ from rsclviz.cli import main
 from rsclviz.errors import RsclvizError
 from rsclviz.model.config import TrainConfig
 from test_cli_measures import write_arrays
-from test_train_fixtures import make_backbone, make_dataset, make_episode, one_thread  # noqa: F401
 
 
 @pytest.fixture(scope="module")
-def fx(tmp_path_factory):
+def fx(tmp_path_factory, make_dataset, make_backbone):
     root = tmp_path_factory.mktemp("regr")
     data = make_dataset(root / "data", episodes=2, length=24, size=32)
     return {"root": root, "data": data, "bb": make_backbone(root / "bb", data, steps=2)}
@@ -283,7 +282,7 @@ def test_sizes_are_validated_and_bounded(fx, tmp_path, capsys, argv, message):
 
 # -- 9. temporaries of a killed writer ------------------------------------------------------------
 
-def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
+def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path, make_episode):
     from rsclviz.datasets import write_dataset
     from rsclviz.io import temp_prefix
 
