@@ -29,6 +29,7 @@ from rsclviz.metrics.cknna import cka, cknna_from_graphs, mutual_knn_from_graphs
 from rsclviz.metrics.knn import phase_accuracy, scene_accuracy
 from rsclviz.metrics.neighbors import knn_graph
 from rsclviz.metrics.phase import PhaseLabels, phase_labels
+from rsclviz.validate import MAX_SEED, check_choice, check_int
 
 SCHEMA = "rsclviz.report/1"
 
@@ -46,8 +47,6 @@ class Protocol:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        from rsclviz.validate import MAX_SEED, check_choice, check_int
-
         for name, lo in (("k_cknna", 2), ("k_knn", 1), ("n_phases", 1), ("n_boot", 1), ("n_perm", 1)):
             check_int(name, getattr(self, name), lo, 1_000_000)
         check_int("seed", self.seed, 0, MAX_SEED)

@@ -20,6 +20,7 @@ from typing import Any
 
 from rsclviz.errors import RsclvizError
 from rsclviz.io import one_line
+from rsclviz.validate import MAX_SEED, MAX_THREADS, check_bool, check_choice, check_int, check_number
 
 SIZES = ("tiny", "small")
 SOFT_TARGETS = ("state", "none", "next_action", "next_action_seq")
@@ -132,8 +133,6 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         """Type and range of every field (before any work; bounds keep a run inside an ordinary
         machine: see LIMITS)."""
-        from rsclviz.validate import MAX_SEED, MAX_THREADS, check_bool, check_choice, check_int, check_number
-
         w = "config"
         check_choice("size", self.size, SIZES, w)
         if self.rscl_reduction not in ("mean", "sum"):

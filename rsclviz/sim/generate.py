@@ -27,6 +27,7 @@ from typing import Any, Iterator, Sequence
 from rsclviz.datasets.lerobot_v3 import write_dataset
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
+from rsclviz.io import check_output_dir
 from rsclviz.progress import make_progress
 from rsclviz.sim import staging
 from rsclviz.sim.plan import GenerateArgs, ReplaySpec, plan_generation, plan_replay
@@ -34,6 +35,7 @@ from rsclviz.sim.rollout import (FEATURE_DOCS, FEATURE_NAMES, FPS, ROBOT_TYPE, E
                                  check_replayable, generate_episode, replay_episode)
 from rsclviz.sim.scenes import FAMILIES
 from rsclviz.sim.tasks import TASKS
+from rsclviz.validate import MAX_WORKERS
 
 # Environment of the spawned workers: one rasteriser thread each (images are tiny; several
 # workers share the cores), EGL when there is no display.
@@ -58,9 +60,6 @@ def generate(out: str | os.PathLike, args: GenerateArgs, *, workers: int = 2, pr
     """Make (or finish) the dataset `out` described by `args`."""
     out = Path(out)
     t0 = time.perf_counter()
-    from rsclviz.io import check_output_dir
-    from rsclviz.validate import MAX_WORKERS
-
     if workers < 1:
         raise RsclvizError(f"--workers must be >= 1, got {workers}")
     if workers > MAX_WORKERS:

@@ -23,6 +23,7 @@ from rsclviz.sim.model import CAMERAS
 from rsclviz.sim.rollout import EpisodeSpec
 from rsclviz.sim.scenes import FAMILIES, family_id
 from rsclviz.sim.tasks import TASK_NAMES
+from rsclviz.validate import MAX_SEED
 
 PRESETS: dict[str, dict[str, Any]] = {
     # a few dozen episodes: the demo pipeline and tests (each task in each family twice)
@@ -83,7 +84,6 @@ def make_args(*, preset: str | None, episodes: int | None, tasks: str | None, fa
         raise RsclvizError(f"--image-size must be in {MIN_IMAGE}..{MAX_IMAGE}, got {image_size}")
     if seed < 0:
         raise RsclvizError(f"--seed must be >= 0, got {seed}")
-    from rsclviz.validate import MAX_SEED
 
     if seed > MAX_SEED:
         raise RsclvizError(f"--seed must be <= {MAX_SEED} (the limit), got {seed}")

@@ -37,6 +37,7 @@ import numpy as np
 
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_path, read_npy
+from rsclviz.validate import MAX_SEED, check_int
 
 METHODS = ("pca", "umap", "tsne")
 DIMS = (2, 3)
@@ -84,8 +85,6 @@ def cache_key(x: np.ndarray, method: str, dim: int, seed: int, params: dict[str,
 def cache_path(x: np.ndarray, method: str = "pca", dim: int = 2, seed: int = 0,
                cache_root: str | os.PathLike | None = None, **params: Any) -> Path:
     """The cache file `project(x, method, dim, seed, **params)` reads and writes."""
-    from rsclviz.validate import MAX_SEED, check_int
-
     check_int("seed", seed, 0, MAX_SEED)
     x = np.asarray(x)
     method, dim, full = _check(x, method, dim, params)
@@ -121,8 +120,6 @@ def project(x: np.ndarray, method: str = "pca", dim: int = 2, seed: int = 0, cac
     Raises `RsclvizError` for an unknown method/dim/parameter, non-finite input, or too few
     samples for the method.
     """
-    from rsclviz.validate import MAX_SEED, check_int
-
     check_int("seed", seed, 0, MAX_SEED)
     x = np.asarray(x)
     method, dim, full = _check(x, method, dim, params)
