@@ -124,6 +124,13 @@ def _bundle_from_arrays(d: Path, name: str = "b.npz", **kw) -> tuple[int, Path]:
 
 
 @pytest.fixture(scope="session")
+def write_arrays():
+    """write_arrays(dir, n_ep=12, t=10, seed=0, nan=False) -> {key: .npy path}: the arrays
+    `bundle_from_arrays` bundles (embeddings, states, episode, scene)."""
+    return _write_arrays
+
+
+@pytest.fixture(scope="session")
 def bundle_from_arrays():
     """bundle_from_arrays(dir, name="b.npz", n_ep=12, t=10, seed=0, nan=False) -> (exit status,
     path): `rsclviz bundle from-arrays` on 12 x 10 samples whose embeddings follow the 3-d state

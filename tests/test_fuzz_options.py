@@ -22,14 +22,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rsclviz.cli import main
-from test_cli_measures import write_arrays
 
 FUZZ = settings(max_examples=20, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 
 @pytest.fixture(scope="module")
-def fx(tmp_path_factory, make_dataset, make_backbone):
+def fx(tmp_path_factory, make_dataset, make_backbone, write_arrays):
     """Tiny dataset, backbone, trained run and bundle, plus a directory of bad output paths."""
     from rsclviz.model.config import TrainConfig
     from rsclviz.train.trainer import train

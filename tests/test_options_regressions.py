@@ -17,7 +17,6 @@ import pytest
 from rsclviz.cli import main
 from rsclviz.errors import RsclvizError
 from rsclviz.model.config import TrainConfig
-from test_cli_measures import write_arrays
 
 
 @pytest.fixture(scope="module")
@@ -211,7 +210,7 @@ def test_pipeline_and_demo_options_fail_before_generating(tmp_path, capsys, argv
     assert not out.exists()
 
 
-def test_bad_out_of_analyze_extract_evaluate_pretrain_fails_first(fx, tmp_path, capsys):
+def test_bad_out_of_analyze_extract_evaluate_pretrain_fails_first(fx, tmp_path, capsys, write_arrays):
     paths = write_arrays(tmp_path, n_ep=4, t=6)
     bundle = tmp_path / "b.npz"
     assert main(["bundle", "from-arrays", "--embeddings", str(paths["embeddings"]), "--states",
@@ -235,7 +234,7 @@ def test_bad_out_of_analyze_extract_evaluate_pretrain_fails_first(fx, tmp_path, 
 
 # -- 5. analyze on 1-D and 0-D embeddings -------------------------------------------------------
 
-def test_tsne_figures_of_one_dimensional_embeddings(tmp_path, capsys):
+def test_tsne_figures_of_one_dimensional_embeddings(tmp_path, capsys, write_arrays):
     paths = write_arrays(tmp_path, n_ep=6, t=10)
     np.save(paths["embeddings"], np.load(paths["embeddings"])[:, :1])
     bundle = tmp_path / "b1.npz"
@@ -353,7 +352,7 @@ def test_multi_line_messages_and_warnings_become_one_line(monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("seed", ["-1", str(2**32)])
-def test_seeds_outside_what_umap_and_tsne_accept_are_refused_first(tmp_path, capsys, seed):
+def test_seeds_outside_what_umap_and_tsne_accept_are_refused_first(tmp_path, capsys, seed, write_arrays):
     paths = write_arrays(tmp_path, n_ep=4, t=6)
     bundle = tmp_path / "b.npz"
     assert main(["bundle", "from-arrays", "--embeddings", str(paths["embeddings"]), "--states",
