@@ -109,7 +109,8 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "config") -> "TrainConfig":
         known = {f.name for f in fields(cls)}
-        d = {k: v for k, v in d.items() if k != "extra"}  # an unused field runs before 2026-12-15 saved
+        if isinstance(d.get("extra"), dict):  # an unused field that runs before 2026-12-15 saved
+            d = {k: v for k, v in d.items() if k != "extra"}
         unknown = sorted(set(d) - known)
         if unknown:
             raise RsclvizError(f"{where}: unknown config key(s) {', '.join(unknown)}")
@@ -158,8 +159,6 @@ class TrainConfig:
             check_number(name, getattr(self, name), 0, 1, open_hi=True, where=w)
         check_number("cutoff_ratio", self.cutoff_ratio, 0, 1, open_lo=True, open_hi=True, where=w)
         check_number("warmup_ratio", self.warmup_ratio, 0, 1, open_hi=True, where=w)
-        if not isinstance(self.extra, dict):
-            bad(f"extra must be a table, got {self.extra!r}")
         return self
 
 
