@@ -43,7 +43,8 @@ def test_nan_input_is_one_line_exit_2_and_no_file(tmp_path, capsys, bundle_from_
     assert "'embeddings'" in one_error_line(capsys)
 
 
-def test_an_npz_given_as_embeddings_is_refused_before_it_is_read(tmp_path, capsys, monkeypatch):
+def test_an_npz_given_as_embeddings_is_refused_before_it_is_read(tmp_path, capsys, monkeypatch,
+                                                                  write_arrays):
     """Regression: the .npy options went through a reader of both formats, which decompressed a
     whole .npz before refusing it."""
     import rsclviz.io
