@@ -10,7 +10,6 @@ and the final flow-matching loss of each variant, next to the paper's success ra
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 from common import load_report, parser, pct, provenance, write_markdown
 

@@ -1,7 +1,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from rsclviz.bundle import Bundle
 from rsclviz.cli import main

@@ -3,7 +3,6 @@ property-based sweep over every subcommand is tests/test_fuzz_options.py)."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess

@@ -67,7 +67,6 @@ class OpenDoor(Task):
         w, d, h, t = WIDTH, DEPTH, HEIGHT, WALL
         cab = f'class="object" rgba="{palette["cabinet"]}"'
         hl = handle_local()
-        hx_door = -DOOR_T - HANDLE_OFFSET / 2
         return f"""
     <body name="cabinet" pos="{fmt([layout['cabinet_x'], layout['cabinet_y'], TABLE_Z])}" euler="0 0 {layout['cabinet_yaw']:.6f}">
       <geom name="plinth" type="box" size="{fmt([d / 2 - 0.01, w / 2 - 0.01, PLINTH / 2])}" pos="{fmt([d / 2, 0, PLINTH / 2])}" {cab}/>
