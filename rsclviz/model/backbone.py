@@ -31,7 +31,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from safetensors.torch import load_file, save_file
+
 from rsclviz.errors import RsclvizError
+from rsclviz.io import atomic_path, check_safetensors, file_sha256, read_json, refuse_pickle, write_json
+from rsclviz.validate import MAX_SEED, check_choice, check_int, check_number
 from rsclviz.io import one_line
 
 WEIGHTS = "backbone.safetensors"
@@ -84,7 +88,6 @@ class BackboneConfig:
 
     def validate(self) -> "BackboneConfig":
         """Type and range of the pre-training values (before any work)."""
-        from rsclviz.validate import MAX_SEED, check_choice, check_int, check_number
 
         w = "backbone config"
         check_int("steps", self.steps, 1, 10_000_000, w)
@@ -210,10 +213,6 @@ class Backbone(nn.Module):
 
 def save_backbone(model: Backbone, out: str | os.PathLike) -> None:
     """Write backbone.safetensors then backbone.json (config + sha256 of the weights), atomically."""
-    from safetensors.torch import save_file
-
-    from rsclviz.io import atomic_path, file_sha256, write_json
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
@@ -232,10 +231,6 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
     - a Hugging Face vision model directory (`config.json` with a `model_type`, e.g. SigLIP),
       wrapped by `rsclviz.model.hf_backbone.HFBackbone` (needs `transformers`).
     `cameras` sets the view order for an HF backbone (a native one stores its own)."""
-    from safetensors.torch import load_file
-
-    from rsclviz.io import check_safetensors, file_sha256, read_json, refuse_pickle
-
     p = Path(path)
     refuse_pickle(p)
     if not p.is_dir():

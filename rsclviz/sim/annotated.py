@@ -19,6 +19,7 @@ pick-place target xy | door handle xyz (it swings with the door).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -27,8 +28,14 @@ import numpy as np
 
 from rsclviz.errors import RsclvizError
 from rsclviz.sim import arm
+from rsclviz.sim.env import layout_rng
+from rsclviz.sim.generate import _init_worker, _worker_env
 from rsclviz.sim.model import CAMERAS
+from rsclviz.sim.rollout import simulate
+from rsclviz.sim.scene_view import SceneView
 from rsclviz.sim.scenes import N_FAMILIES
+from rsclviz.sim.tasks import get_task
+from rsclviz.sim.tasks.open_door import handle_pose
 
 # (name, task, coordinates): slices of the label vector in this order
 LABELS: tuple[tuple[str, str, int], ...] = (("target", "reach", 3), ("cube", "pick_place", 3),
@@ -53,8 +60,6 @@ def label_slices() -> dict[str, slice]:
 def object_labels(task: str, layout: dict[str, Any], env_state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Labels float32 [T, LABEL_DIM] and mask [LABEL_DIM] of a trajectory's frames, from its layout
     and `observation.environment_state` [T, 8] (door angle, cube position, cube quaternion)."""
-    from rsclviz.sim.tasks.open_door import handle_pose
-
     sl = label_slices()
     T = len(env_state)
     y = np.zeros((T, LABEL_DIM), np.float32)
@@ -99,8 +104,6 @@ class _Pose:
 
 def pose_bank(task: str, rollouts: int, seed: int) -> list[_Pose]:
     """Every frame of `rollouts` simulated expert rollouts of `task` (seeds no dataset uses)."""
-    from rsclviz.sim.rollout import simulate
-
     seeds = np.random.SeedSequence([int(seed), 0xBA4C, TASKS.index(task)]).generate_state(rollouts, np.uint32)
     out = []
     for s in seeds:
@@ -124,10 +127,6 @@ def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, 
     """Frames of each scene: its own layout (objects at their initial pose unless a bank pose has
     moved them), the arm from random bank poses of its task, half of them perturbed. Consecutive
     scenes of one task, family and variant share a render model (`SceneView.relayout`)."""
-    from rsclviz.sim.env import layout_rng
-    from rsclviz.sim.scene_view import SceneView
-    from rsclviz.sim.tasks import get_task
-
     scenes, bank, per_scene, arm_noise, image_size, cameras = job
     out = []
     view, key = None, None
@@ -190,10 +189,6 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
     if workers == 1 or len(jobs) == 1:
         parts = [r for j in jobs for r in _render_scenes(j)]
     else:
-        import os
-
-        from rsclviz.sim.generate import _init_worker, _worker_env
-
         with _worker_env(), ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                                 initializer=_init_worker, initargs=(os.getpid(),)) as pool:
             parts = [r for rs in pool.map(_render_scenes, jobs) for r in rs]

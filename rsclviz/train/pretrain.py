@@ -28,8 +28,17 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from safetensors.torch import load_file, save_file
+
+from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
-from rsclviz.model.backbone import Backbone, BackboneConfig, preprocess, save_backbone
+from rsclviz.io import atomic_path, check_output_dir, removed_on_failure, write_json, write_text
+from rsclviz.model.backbone import META, Backbone, BackboneConfig, preprocess, save_backbone
+from rsclviz.progress import make_progress
+from rsclviz.validate import MAX_THREADS, MAX_WORKERS, check_int
+
+# rsclviz.sim (mujoco, the EGL setup) is imported inside the grounding functions: SimCLR
+# pre-training, and every import of this module, need no renderer.
 
 OBJECTIVES = ("simclr", "grounding")
 HEAD = "grounding_head.safetensors"
@@ -50,10 +59,6 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     preset) in the dataset's scene families and tasks, rendered with `workers` processes at the
     dataset's resolution; the dataset's own frames are not used.
     `threads`: torch threads (1: steadier than 2 on a shared 2-core machine)."""
-    from rsclviz.datasets.reader import open_dataset
-    from rsclviz.io import check_output_dir, removed_on_failure
-    from rsclviz.model.backbone import META
-    from rsclviz.validate import MAX_THREADS, MAX_WORKERS, check_int
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
@@ -192,8 +197,6 @@ def _optimize(params: list[nn.Parameter], cfg: BackboneConfig, loss_fn, label: s
               progress: bool) -> tuple[list[dict[str, Any]], float]:
     """`cfg.steps` AdamW steps (weight decay 1e-4, `_schedule`) on `loss_fn()`; returns the
     per-step log and the seconds it took."""
-    from rsclviz.progress import make_progress
-
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-4)
     t0 = time.perf_counter()
     log: list[dict[str, Any]] = []
@@ -235,8 +238,6 @@ def _pretrain_simclr(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int,
 
 
 def _finish(model: Backbone, out, log: list[dict[str, Any]], elapsed: float, ds, extra: dict[str, Any]) -> dict[str, Any]:
-    from rsclviz.io import write_json, write_text
-
     out = Path(out)
     save_backbone(model, out)
     write_text(out / "pretrain_metrics.jsonl", "".join(json.dumps(r) + "\n" for r in log))
@@ -340,10 +341,6 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
 
 
 def save_head(head: nn.Linear, mu: torch.Tensor, path: Path) -> None:
-    from safetensors.torch import save_file
-
-    from rsclviz.io import atomic_path
-
     state = {"weight": head.weight.detach().contiguous(), "bias": head.bias.detach().contiguous(),
              "mean": mu.float().contiguous(), "scale": torch.tensor([LABEL_SCALE])}
     with atomic_path(path, suffix=".safetensors") as tmp:
@@ -352,8 +349,6 @@ def save_head(head: nn.Linear, mu: torch.Tensor, path: Path) -> None:
 
 def load_head(path: str | os.PathLike) -> tuple[nn.Linear, torch.Tensor, float]:
     """(head, label mean [LABEL_DIM], scale): positions = head(image tokens) * scale + mean."""
-    from safetensors.torch import load_file
-
     st = load_file(str(path))
     head = nn.Linear(st["weight"].shape[1], st["weight"].shape[0])
     head.load_state_dict({"weight": st["weight"], "bias": st["bias"]})
