@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from rsclviz.errors import RsclvizError
-from rsclviz.io import atomic_path, read_npz
+from rsclviz.io import atomic_path, parse_json_object, read_npz
 
 REQUIRED = ("embeddings", "states", "episode", "frame")
 OPTIONAL = ("scene", "task", "group", "meta")
@@ -110,12 +110,7 @@ class Bundle:
                 _check_constant_per_episode(name, lab, episode, src)
         meta = self.meta
         if isinstance(meta, str):
-            try:
-                meta = json.loads(meta) if meta else {}
-            except json.JSONDecodeError as e:
-                raise RsclvizError(f"{src}key 'meta': not valid JSON ({e.msg})") from None
-            except RecursionError:
-                raise RsclvizError(f"{src}key 'meta': JSON nested too deeply") from None
+            meta = parse_json_object(meta, f"{src}key 'meta'") if meta else {}
         if not isinstance(meta, dict):
             raise RsclvizError(f"{src}key 'meta': expected a JSON object, got {type(meta).__name__}")
         for k, v in (("embeddings", emb), ("states", states), ("episode", episode), ("frame", frame),
@@ -215,15 +210,7 @@ def parse_meta(text: str | None) -> dict:
             text = path.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as e:
             raise RsclvizError(f"{path}: cannot read meta ({getattr(e, 'strerror', None) or e})") from None
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise RsclvizError(f"{where}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
-    except RecursionError:
-        raise RsclvizError(f"{where}: JSON nested too deeply") from None
-    if not isinstance(obj, dict):
-        raise RsclvizError(f"{where}: expected a JSON object, got {type(obj).__name__}")
-    return obj
+    return parse_json_object(text, where)
 
 
 def _check_frames(episode: np.ndarray, frame: np.ndarray, src: str) -> None:

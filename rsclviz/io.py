@@ -458,6 +458,19 @@ def one_line(e: BaseException | str) -> str:
     return " ".join(str(e).split())
 
 
+def parse_json_object(text: str, where: str) -> dict:
+    """JSON text that must hold an object; any problem is one RsclvizError starting with `where`."""
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise RsclvizError(f"{where}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except RecursionError:
+        raise RsclvizError(f"{where}: JSON nested too deeply") from None
+    if not isinstance(obj, dict):
+        raise RsclvizError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+    return obj
+
+
 def read_json(path: str | os.PathLike, expect: type | None = None) -> Any:
     """A JSON file (optionally of type `expect`); any problem is one RsclvizError naming it."""
     path = Path(path)
