@@ -147,7 +147,7 @@ class Bundle:
         """Fail clearly unless N is large enough for neighbourhoods of size k (N > k + 3)."""
         if self.n <= k + 3:
             raise RsclvizError(f"{self.source or 'bundle'}: N={self.n} samples is too few for "
-                               f"{what}={k} (need N > {what} + 3)")
+                               f"`{what}={k}` (need N > {k + 3})")
 
     def select(self, rows: np.ndarray) -> "Bundle":
         """A sub-bundle of the given rows (kept in the given order)."""

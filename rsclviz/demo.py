@@ -60,7 +60,7 @@ def run_demo(out: str | os.PathLike, preset: str = "quick", workers: int = 2, st
     if not _dataset_matches(data, args.to_json()):
         if data.exists() and (data / "meta").exists():
             raise RsclvizError(f"{data}: holds a dataset made with other arguments; "
-                               "remove it or choose another --out")
+                               "remove it or choose another `out`")
         generate(data, args, workers=workers, progress=progress)
     ds = open_dataset(data)
     bundles = []

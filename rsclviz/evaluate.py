@@ -84,9 +84,9 @@ def wilson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, flo
 def _check_request(task: str, episodes: int) -> None:
     """One-line errors for an unknown task or a non-positive episode count."""
     if task not in TASK_NAMES:
-        raise RsclvizError(f"--task: unknown task {task!r} (choose from {', '.join(TASK_NAMES)})")
+        raise RsclvizError(f"task: unknown task {task!r} (choose from {', '.join(TASK_NAMES)})")
     if episodes < 1:
-        raise RsclvizError(f"--episodes must be >= 1, got {episodes}")
+        raise RsclvizError(f"episodes must be >= 1, got {episodes}")
 
 
 def eval_episodes(task: str, episodes: int, families: tuple[int, ...], seed: int = 0,
@@ -113,7 +113,7 @@ def dataset_episodes(data: str | os.PathLike, task: str, episodes: int, families
         m = ds.episode_meta(i)
         if any(k not in m for k in ("task_name", "seed", "family", "variant")):
             raise RsclvizError(f"{ds.root}: episode {i} has no generator metadata (task_name, seed, family, "
-                               "variant); --states-from needs a dataset made by `rsclviz generate`")
+                               "variant); `states_from` needs a dataset made by `rsclviz generate`")
         bad = [k for k in ("seed", "family", "variant") if isinstance(m[k], bool)
                or not isinstance(m[k], int) or m[k] < 0]
         if bad:
@@ -286,13 +286,13 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
     else:
         size = image_size or 96
     if not 1 <= execute <= 16:
-        raise RsclvizError(f"--execute must be in 1..16, got {execute}")
+        raise RsclvizError(f"execute must be in 1..16, got {execute}")
     if batch < 1:
-        raise RsclvizError(f"--batch must be >= 1, got {batch}")
+        raise RsclvizError(f"batch must be >= 1, got {batch}")
     if seed < 0:
-        raise RsclvizError(f"--seed must be >= 0, got {seed}")
+        raise RsclvizError(f"seed must be >= 0, got {seed}")
     if seed > MAX_SEED:
-        raise RsclvizError(f"--seed must be <= {MAX_SEED} (the limit), got {seed}")
+        raise RsclvizError(f"seed must be <= {MAX_SEED} (the limit), got {seed}")
     if states_from is None:
         specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
     else:
@@ -300,7 +300,7 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
     jobs = [(specs[i:i + batch], size) for i in range(0, len(specs), batch)]
     record = record_rrd is not None
     if record:
-        require_rerun("--record-rrd")  # before any rollout
+        require_rerun("`record_rrd`")  # before any rollout
     results: list[dict[str, Any]] = []
 
     def collect(groups) -> None:
@@ -324,7 +324,7 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
                 collect(pool.map(_work, jobs))
         except BrokenProcessPool:
             raise RsclvizError("an evaluation worker process died (out of memory, or a script without "
-                               "an `if __name__ == '__main__':` guard); try --workers 1") from None
+                               "an `if __name__ == '__main__':` guard); try `workers=1`") from None
     if record:
         save_rollouts_rrd(results, record_rrd)
         for r in results:

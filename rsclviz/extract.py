@@ -49,7 +49,7 @@ def _downsample(images: np.ndarray, size: int) -> np.ndarray:
     """Area-average uint8 [T, H, W, 3] to float32 [T, size, size, 3] in [0, 1] (H, W divisible)."""
     t, h, w, c = images.shape
     if h % size or w % size:
-        raise RsclvizError(f"camera images {h}x{w} are not divisible by --pixel-size {size}")
+        raise RsclvizError(f"camera images {h}x{w} are not divisible by pixel_size={size}")
     x = images.reshape(t, size, h // size, size, w // size, c).astype(np.float32)
     return x.mean(axis=(2, 4)) / 255.0
 
@@ -76,7 +76,7 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
     if kind not in REFERENCES:
         raise RsclvizError(f"unknown reference {kind!r}; expected one of {REFERENCES}")
     if stride < 1:
-        raise RsclvizError(f"--stride must be >= 1, got {stride}")
+        raise RsclvizError(f"stride must be >= 1, got {stride}")
     if STATE_KEY not in dataset.feature_keys:
         raise RsclvizError(f"{dataset.root}: no {STATE_KEY!r} feature (found {dataset.feature_keys})")
     want_images = kind == "pixels"
@@ -295,7 +295,7 @@ def _pool(x, pool: str, w=None):
     if pool == "flatten":
         return x.reshape(x.shape[0], -1)
     if w is None:
-        raise RsclvizError("--pool summary applies to --layer adapter (the summary token)")
+        raise RsclvizError("`pool='summary'` applies to `layer='adapter'` (the summary token)")
     return w
 
 
@@ -308,13 +308,13 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     frame, scene, task, group and provenance (checkpoint hash, layer, pooling, dataset, stride).
     """
     if layer not in LAYERS:
-        raise RsclvizError(f"--layer must be one of {LAYERS}, got {layer!r}")
+        raise RsclvizError(f"layer must be one of {LAYERS}, got {layer!r}")
     if pool not in POOLS:
-        raise RsclvizError(f"--pool must be one of {POOLS}, got {pool!r}")
+        raise RsclvizError(f"pool must be one of {POOLS}, got {pool!r}")
     if pool == "summary" and layer != "adapter":
-        raise RsclvizError("--pool summary applies to --layer adapter (the summary token)")
+        raise RsclvizError("`pool='summary'` applies to `layer='adapter'` (the summary token)")
     if stride < 1:
-        raise RsclvizError(f"--stride must be >= 1, got {stride}")
+        raise RsclvizError(f"stride must be >= 1, got {stride}")
     policy = load_policy(run, backbone=backbone)
     cams = list(policy.backbone.cameras)
     missing = [c for c in cams if c not in dataset.cameras]
@@ -369,6 +369,6 @@ def extract_checkpoint(path, dataset, layer: str | None = None, layout: str | No
     if kind != "rsclviz":
         raise RsclvizError(f"{path}: not a checkpoint directory")
     if layout is not None:
-        raise RsclvizError("--layout applies to LeRobot checkpoints (rsclviz layers are batch-first)")
+        raise RsclvizError("layout applies to LeRobot checkpoints (rsclviz layers are batch-first)")
     return checkpoint_bundle(path, dataset, layer=layer or "adapter", pool=pool, stride=stride,
                              episodes=episodes, batch_size=batch_size or 64, progress=progress)

@@ -298,21 +298,21 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
     from rsclviz.progress import track
 
     if stride < 1:
-        raise RsclvizError(f"--stride must be >= 1, got {stride}")
+        raise RsclvizError(f"stride must be >= 1, got {stride}")
     if pool not in ("mean", "flatten"):
-        raise RsclvizError(f"--pool for a LeRobot checkpoint must be mean or flatten, got {pool!r}")
+        raise RsclvizError(f"pool must be mean or flatten for a LeRobot checkpoint, got {pool!r}")
     lp = load_lerobot_policy(path)
     spec = DEFAULT_LAYERS.get(lp.type)
     if layer is None:
         if spec is None:
             raise RsclvizError(
                 f"{lp.path}: no default conditioning layer for LeRobot {lp.type!r} policies "
-                f"(defaults: {', '.join(sorted(DEFAULT_LAYERS))}); pass --layer MODULE (and --layout)")
+                f"(defaults: {', '.join(sorted(DEFAULT_LAYERS))}); pass `layer='MODULE'` (and `layout`)")
         layer = spec.layer
     if layout is None:
         layout = spec.layout if spec is not None and layer == spec.layer else "batch-first"
     if layout not in ("batch-first", "sequence-first"):
-        raise RsclvizError(f"--layout must be batch-first or sequence-first, got {layout!r}")
+        raise RsclvizError(f"layout must be batch-first or sequence-first, got {layout!r}")
     module_name, _, argument = layer.partition(":")
     argument = int(argument) if argument.isdigit() else (argument or None)
     require_module(lp.policy, module_name)

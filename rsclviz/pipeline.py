@@ -67,7 +67,7 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
-            raise RsclvizError(f"--preset must be one of {PRESETS}, got {self.preset!r}")
+            raise RsclvizError(f"preset must be one of {PRESETS}, got {self.preset!r}")
         if self.backbone_objective not in ("simclr", "grounding"):
             raise RsclvizError(f"backbone_objective must be simclr or grounding, got {self.backbone_objective!r}")
         if self.train_settings:
@@ -76,9 +76,9 @@ class PipelineConfig:
                 raise RsclvizError(f"train_settings: {', '.join(sorted(fixed))} are set by the pipeline")
             TrainConfig.for_size(self.size, **dict(self.train_settings))  # checked before any work
         if not self.seeds:
-            raise RsclvizError("--seeds: give at least one seed")
+            raise RsclvizError("seeds: give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
-            raise RsclvizError(f"--seeds: duplicate seeds in {list(self.seeds)}")
+            raise RsclvizError(f"seeds: duplicate seeds in {list(self.seeds)}")
         check_choice("size", self.size, SIZES)
         for s in self.seeds:
             check_int("seeds", s, 0, MAX_SEED)

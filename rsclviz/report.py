@@ -124,8 +124,8 @@ def bundle_phases(bundles: list[Bundle], n_phases: int = 32,
 
 def check_measurable(bundle: Bundle, protocol: Protocol) -> None:
     """Fail fast (RsclvizError) on bundles the measures cannot use, before any work starts."""
-    bundle.require(protocol.k_cknna, "--k-cknna")
-    bundle.require(protocol.k_knn, "--k-knn")
+    bundle.require(protocol.k_cknna, "k_cknna")
+    bundle.require(protocol.k_knn, "k_knn")
     if bundle.n_episodes < 2:
         raise RsclvizError(f"{bundle.source or bundle.name}: KNN accuracy needs at least 2 episodes "
                            f"(found {bundle.n_episodes})")

@@ -80,7 +80,7 @@ def test_bad_meta(tmp_path):
 def test_require_k():
     b = Bundle(**arrays(n_ep=2, t=6))
     b.require(8)
-    with pytest.raises(RsclvizError, match="too few for k=9"):
+    with pytest.raises(RsclvizError, match="too few for `k=9`"):
         b.require(9)
 
 

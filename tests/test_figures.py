@@ -40,7 +40,7 @@ def test_task_rows_default_and_errors(tmp_path, capsys):
     assert np.all(b.task[task_rows(b, "reach")] == "reach")
     assert main(["analyze", str(tmp_path / "a.npz"), "--out", str(tmp_path / "r"),
                  "--figure-task", "fly"]) == 2
-    assert "--figure-task 'fly'" in capsys.readouterr().err
+    assert "--figure-task: 'fly' is no task" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
     assert main(["analyze", str(tmp_path / "a.npz"), "--out", str(tmp_path / "r"),
                  "--projections", "isomap"]) == 2

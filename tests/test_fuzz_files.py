@@ -349,7 +349,7 @@ def test_fuzz_toml_config(fx, text):
 
 @pytest.fixture(scope="module")
 def v21(tmp_path_factory):
-    from test_datasets import make_v21
+    from lerobot_v21 import make_v21
 
     root = tmp_path_factory.mktemp("fuzzv21") / "v21"
     make_v21(root, n=2)

@@ -64,17 +64,26 @@ def test_paper_preset_spreads_episodes_over_tasks_and_families():
     (dict(tasks="reach,swim"), "unknown task 'swim'"),
     (dict(tasks="reach,reach"), "listed twice"),
     (dict(tasks="reach,"), "empty item"),
-    (dict(families="0,9"), "--families: unknown scene family '9'"),
+    (dict(families="0,9"), "families: unknown scene family '9'"),
     (dict(families="1,stove_front_right"), "listed twice"),
-    (dict(episodes=0), "--episodes must be >= 1"),
-    (dict(image_size=8), "--image-size must be in 16..1024"),
-    (dict(seed=-1), "--seed must be >= 0"),
-    (dict(replay_from="x", tasks="reach"), "do not apply with --replay-from"),
+    (dict(episodes=0), "episodes must be >= 1"),
+    (dict(image_size=8), "image_size must be in 16..1024"),
+    (dict(seed=-1), "seed must be >= 0"),
+    (dict(replay_from="x", tasks="reach"), "do not apply with `replay_from`"),
 ])
 def test_bad_arguments_are_one_line_errors(kw, message):
     with pytest.raises(RsclvizError, match=message.replace("(", r"\(")) as e:
         _args(**kw)
     assert "\n" not in str(e.value)
+
+
+def test_cli_messages_name_the_flags(tmp_path, capsys):
+    from rsclviz.cli import main
+
+    assert main(["generate", "--out", str(tmp_path / "d"), "--image-size", "8"]) == 2
+    assert "--image-size must be in 16..1024" in capsys.readouterr().err
+    assert main(["generate", "--out", str(tmp_path / "d"), "--replay-from", "x", "--tasks", "reach"]) == 2
+    assert "--preset and --tasks do not apply with --replay-from" in capsys.readouterr().err
 
 
 # -- generation --------------------------------------------------------------------------------
@@ -163,12 +172,12 @@ def test_replay_refuses_datasets_it_cannot_replay(small, tmp_path, capsys):
     assert main(["generate", "--replay-from", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
     assert "no such dataset" in capsys.readouterr().err
     assert main(["generate", "--replay-from", str(small), "--out", str(tmp_path / "o"), "--episodes", "9"]) == 2
-    assert "has only 5 episodes" in capsys.readouterr().err
+    assert "--episodes must be <= 5" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, message", [
     (["--tasks", "fly"], "--tasks: unknown task 'fly'"),
-    (["--families", "moon"], "--families: unknown scene family 'moon'"),
+    (["--families", "moon"], "families: unknown scene family 'moon'"),
     (["--workers", "0"], "--workers must be >= 1"),
     (["--preset", "big"], "--preset: unknown preset 'big'"),
 ])

@@ -56,7 +56,7 @@ def test_loss_equals_direct_formula(seed):
 def test_identity_targets_reduce_to_infonce():
     g = torch.Generator().manual_seed(3)
     z, za = torch.randn(6, 4, generator=g), torch.randn(6, 4, generator=g)
-    w = soft_targets("none", batch=6)
+    w = soft_targets("none", batch_size=6)
     assert torch.equal(w, torch.eye(6))
     logits = F.normalize(z, dim=1) @ F.normalize(za, dim=1).T / 0.2
     infonce = F.cross_entropy(logits, torch.arange(6))

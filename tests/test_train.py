@@ -85,7 +85,7 @@ def test_run_outputs_checkpoints_and_resume(setup):
     assert np.allclose(w.embeddings[:2], direct["w"].numpy(), atol=1e-5)
     assert np.allclose(e["adapter"].embeddings[:2], direct["h"].mean(dim=1).numpy(), atol=1e-5)
     assert np.allclose(e["projector"].embeddings[:2], direct["z"].numpy(), atol=1e-5)
-    with pytest.raises(RsclvizError, match="--resume"):
+    with pytest.raises(RsclvizError, match="pass `resume=True` to continue it"):
         train(data, bb, run, tiny(steps=4), progress=False)
     s2 = train(data, bb, run, tiny(), resume=True, resume_steps=6, progress=False)
     assert s2["resumed_from"] == 4 and s2["last"]["step"] == 6

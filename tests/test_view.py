@@ -286,7 +286,7 @@ def _fake_viewer_cli(tmp_path: Path) -> tuple[Path, Path]:
 
 
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the listening sockets in /proc")
-def test_spawn_starts_the_viewer_on_loopback_only(tmp_path, bundles, monkeypatch):
+def test_spawn_starts_the_viewer_on_loopback_only(tmp_path, bundles, monkeypatch, free_port):
     """Regression (issue 15): RecordingStream.spawn starts `rerun --port N`, whose gRPC server
     (the whole recording) listens on 0.0.0.0. The viewer is started with --bind 127.0.0.1, gets
     the recording and stays open after spawn_recording returns."""
@@ -297,7 +297,7 @@ def test_spawn_starts_the_viewer_on_loopback_only(tmp_path, bundles, monkeypatch
     monkeypatch.setenv("DISPLAY", ":0")
     monkeypatch.setenv("RERUN_ANALYTICS", "off")
     data = viewer.prepare([bundles[0]], n_phases=4)
-    port = _free_port()
+    port = free_port()
     before = _children(os.getpid())
     viewer.spawn_recording(data, port=port)
     (pid,) = _children(os.getpid()) - before
@@ -315,14 +315,14 @@ def test_spawn_starts_the_viewer_on_loopback_only(tmp_path, bundles, monkeypatch
         os.waitpid(pid, 0)
 
 
-def test_spawn_without_a_usable_display_is_one_line(bundles, monkeypatch, capsys):
+def test_spawn_without_a_usable_display_is_one_line(bundles, monkeypatch, capsys, free_port):
     """DISPLAY set but no X server there: the viewer listens, then exits; the error is one line
     (the viewer's own) and no viewer is left running."""
     monkeypatch.setenv("DISPLAY", ":4242")
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.setenv("RERUN_ANALYTICS", "off")
     monkeypatch.setattr(sys, "platform", "linux")
-    port = _free_port()
+    port = free_port()
     before = _children(os.getpid())
     assert main(["view", bundles[0].source, "--spawn", "--phases", "4", "--grpc-port", str(port)]) == 2
     err = capsys.readouterr().err
@@ -368,12 +368,6 @@ def test_save_is_atomic(tmp_path, bundles, monkeypatch):
     with pytest.raises(RuntimeError):
         viewer.save_recording(data, out)
     assert out.read_bytes() == b"old" and [p.name for p in out.parent.iterdir()] == ["v.rrd"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _listeners(*ports: int) -> set[tuple[str, int]]:
@@ -435,13 +429,13 @@ def test_check_serve_errors(args, message):
 
 
 @pytest.mark.parametrize("bind", ["127.0.0.1", "0.0.0.0"])
-def test_check_serve_port_in_use(bind):
+def test_check_serve_port_in_use(bind, free_port):
     from rsclviz.viz.serve import check_serve
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen(1)
-        taken, free = s.getsockname()[1], _free_port()
+        taken, free = s.getsockname()[1], free_port()
         with pytest.raises(RsclvizError) as e:
             check_serve(free, taken, bind)
         assert str(e.value) == f"web_port: port {taken} is in use on {bind}"
@@ -499,11 +493,11 @@ def test_exposure_warning_and_tunnel():
 
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the listening sockets in /proc")
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_serve_listens_on_loopback_only_and_stops(tmp_path, bundles, capsys):
+def test_serve_listens_on_loopback_only_and_stops(tmp_path, bundles, capsys, free_port):
     from rsclviz.viz.serve import check_serve, rerun_cli_path
 
     data = viewer.prepare([bundles[0]], n_phases=4)
-    grpc, web = _free_port(), _free_port()
+    grpc, web = free_port(), free_port()
     lines: list[str] = []
     server = viewer.serve_recording(data, grpc_port=grpc, web_port=web, wait=False, echo=lines.append)
     try:
@@ -520,7 +514,7 @@ def test_serve_listens_on_loopback_only_and_stops(tmp_path, bundles, capsys):
         # what a viewer gets from the proxy: record it with a second rerun (own loopback port)
         got_path = tmp_path / "served.rrd"
         reader = subprocess.Popen([rerun_cli_path(), server.uri, "--save", str(got_path), "--bind",
-                                   "127.0.0.1", "--port", str(_free_port())],
+                                   "127.0.0.1", "--port", str(free_port())],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             size, stable, deadline = -1, 0, time.time() + 60
@@ -563,7 +557,7 @@ def test_the_child_between_fork_and_exec_only_calls_prctl(monkeypatch):
 
 
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="Linux: PDEATHSIG and /proc")
-def test_a_killed_parent_leaves_no_server_and_nothing_on_disk(tmp_path):
+def test_a_killed_parent_leaves_no_server_and_nothing_on_disk(tmp_path, free_port):
     """SIGKILL to the serving process: its rerun dies with it (PDEATHSIG) and no log folder is
     left in the temp dir (regression: the log lived in an rsclviz-serve-* folder that only a
     finalizer removed)."""
@@ -571,7 +565,7 @@ def test_a_killed_parent_leaves_no_server_and_nothing_on_disk(tmp_path):
     tmp.mkdir()
     code = ("import os, signal, sys\n"
             "from rsclviz.viz.serve import start_server\n"
-            f"s = start_server({_free_port()}, {_free_port()})\n"
+            f"s = start_server({free_port()}, {free_port()})\n"
             "assert os.readlink(f'/proc/{s.pid}/fd/1').endswith(' (deleted)')  # unnamed\n"
             "print(s.pid, flush=True)\n"
             "os.kill(os.getpid(), signal.SIGKILL)\n")
@@ -608,7 +602,7 @@ def test_log_tail_reads_the_log_back_without_moving_the_childs_offset(tmp_path):
     assert log.closed and server.log_tail() == ""
 
 
-def test_serve_refuses_a_port_taken_after_the_check(monkeypatch):
+def test_serve_refuses_a_port_taken_after_the_check(monkeypatch, free_port):
     """A rerun whose gRPC port is taken keeps running with only its web viewer (0.24, 0.26):
     the server is up only once its own process holds both sockets."""
     from rsclviz.viz import serve
@@ -617,7 +611,7 @@ def test_serve_refuses_a_port_taken_after_the_check(monkeypatch):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen(1)
-        taken, web = s.getsockname()[1], _free_port()
+        taken, web = s.getsockname()[1], free_port()
         before = _children(os.getpid())
         with pytest.raises(RsclvizError, match="the rerun server (failed to start|exited at start)"):
             serve.start_server(taken, web, timeout=30)
@@ -625,8 +619,8 @@ def test_serve_refuses_a_port_taken_after_the_check(monkeypatch):
 
 
 @pytest.mark.slow
-def test_cli_serve_prints_a_url_that_answers(tmp_path, bundles):
-    grpc, web = _free_port(), _free_port()
+def test_cli_serve_prints_a_url_that_answers(tmp_path, bundles, free_port):
+    grpc, web = free_port(), free_port()
     viewer.prepare([bundles[0]], n_phases=4)  # phases into the (shared) cache: no JIT in the child
     err = tmp_path / "stderr.txt"
     proc = subprocess.Popen([sys.executable, "-m", "rsclviz", "view", bundles[0].source, "--serve",

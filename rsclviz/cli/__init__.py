@@ -11,6 +11,7 @@ Bad input (`RsclvizError`) is reported as one line on stderr with exit status 2;
 from __future__ import annotations
 
 import os
+import re
 import sys
 
 from rsclviz.cli.app import app
@@ -33,16 +34,58 @@ def one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
-def flag_names(msg: str, argv: list[str] | None) -> str:
-    """Library messages name parameters (`batch_size must be >= 1`); when the user gave that
-    value as a flag (`--batch-size 0`), the message names the flag instead."""
-    import re
+def command_options(argv: list[str]) -> dict[str, tuple[str, str | None, bool]]:
+    """The options of the subcommand `argv` invokes: parameter name -> (flag, negative flag or
+    None, is a boolean flag), e.g. {"record_rrd": ("--record-rrd", "--no-record-rrd", True)}."""
+    import typer.main
 
-    given = {a.split("=", 1)[0] for a in (sys.argv[1:] if argv is None else argv) if a.startswith("--")}
-    m = re.match(r"((?:[a-z ]*config: )?)([a-z][a-z0-9_]*) (must|is not)", msg)
-    if m and "--" + m.group(2).replace("_", "-") in given:
-        flag = "--" + m.group(2).replace("_", "-")
-        return flag + msg[m.end(2):]   # "config: seed must ..." -> "--seed must ..."
+    cmd = typer.main.get_command(app)
+    for tok in argv:
+        subs = getattr(cmd, "commands", None)
+        if subs is None:
+            break
+        if tok in subs:
+            cmd = subs[tok]
+    return {p.name: (p.opts[0], (p.secondary_opts or [None])[0], bool(getattr(p, "is_flag", False)))
+            for p in getattr(cmd, "params", []) if p.name and p.opts and p.opts[0].startswith("--")}
+
+
+_REFERENCE = re.compile(r"`([a-z][a-z0-9_]*)(?:=([^`]*))?`")
+
+
+def flag_names(msg: str, argv: list[str] | None) -> str:
+    """Library messages name parameters; the CLI user sees the flags that set them.
+
+    Two forms are rewritten, both only for options the invoked subcommand has:
+    - a message that starts with a parameter (`batch_size must be >= 1`, `tasks: unknown ...`,
+      after an optional `... config: ` prefix) names the flag when the user gave that flag
+      (otherwise the value came from elsewhere, e.g. a config file, and the name stays);
+    - a parameter quoted in backticks anywhere (`` `resume=True` ``, `` `layer='adapter'` ``,
+      `` `out` ``) becomes the flag as typed: `--resume`, `--layer adapter`, `--out`
+      (`name=False` of a boolean flag gives its negative form, `--no-figures`)."""
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        options = command_options(argv)
+    except Exception:   # never let the error path itself fail
+        return msg
+    given = {a.split("=", 1)[0] for a in argv if a.startswith("--")}
+
+    def reference(m: re.Match) -> str:
+        name, value = m.group(1), m.group(2)
+        if name not in options:
+            return m.group(0)
+        flag, negative, is_flag = options[name]
+        if value is None:
+            return flag
+        value = value.strip("'\"")
+        if is_flag:
+            return (negative or flag) if value == "False" else flag
+        return f"{flag} {value}"
+
+    msg = _REFERENCE.sub(reference, msg)
+    m = re.match(r"((?:[a-z ]*config: )?)([a-z][a-z0-9_]*)( must| is not|:)", msg)
+    if m and m.group(2) in options and options[m.group(2)][0] in given:
+        return options[m.group(2)][0] + msg[m.end(2):]   # "config: seed must ..." -> "--seed must ..."
     return msg
 
 

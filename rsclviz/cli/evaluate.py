@@ -17,7 +17,7 @@ def evaluate(
     task: Annotated[str, typer.Option(help="open_door, pick_place or reach")] = "pick_place",
     episodes: Annotated[int, typer.Option(help="evaluation episodes")] = 50,
     families: Annotated[Optional[str], typer.Option(help="scene families (ids or names), default all")] = None,
-    held_out_scenes: Annotated[bool, typer.Option(help="scene variants never used for training data")] = False,
+    held_out: Annotated[bool, typer.Option("--held-out-scenes/--no-held-out-scenes", help="scene variants never used for training data")] = False,
     seed: Annotated[int, typer.Option(help="seed of the evaluation initial states and of the flow noise")] = 0,
     workers: Annotated[int, typer.Option(help="rollout worker processes")] = 2,
     execute: Annotated[int, typer.Option(help="actions executed per predicted chunk of 16")] = 16,
@@ -51,7 +51,7 @@ def evaluate(
 
         check_output_dir(out)   # before the rollouts, not after
         check_output_file(Path(out) / "eval.json")
-    res = run_eval(checkpoint, task, episodes=episodes, families=fams, held_out=held_out_scenes,
+    res = run_eval(checkpoint, task, episodes=episodes, families=fams, held_out=held_out,
                    seed=seed, workers=workers, execute=execute,
                    record_rrd=None if not record_rrd else Path(out) / "rollouts.rrd", states_from=states_from, batch=batch)
     lo, hi = res["ci95"]

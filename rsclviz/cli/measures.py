@@ -85,7 +85,7 @@ def analyze(
     stride: Annotated[int, typer.Option(help="extraction stride for checkpoint inputs and references")] = 16,
     k_cknna: Annotated[int, typer.Option("--k-cknna", help="neighbours for CKNNA")] = 10,
     k_knn: Annotated[int, typer.Option("--k-knn", help="neighbours for KNN accuracy")] = 5,
-    phases: Annotated[int, typer.Option(help="task-phase classes")] = 32,
+    n_phases: Annotated[int, typer.Option("--phases", help="task-phase classes")] = 32,
     knn_metric: Annotated[str, typer.Option(help="KNN distance: euclidean or cosine")] = "euclidean",
     n_boot: Annotated[int, typer.Option(help="bootstrap resamples for intervals")] = 1000,
     n_perm: Annotated[int, typer.Option(help="permutations for the CKNNA null")] = 200,
@@ -105,9 +105,7 @@ def analyze(
     from rsclviz.progress import make_progress
     from rsclviz.report import Protocol, build_report, check_measurable, render_markdown, write_report
 
-    if phases < 1:   # the library's n_phases
-        raise RsclvizError(f"--phases must be >= 1, got {phases}")
-    protocol = Protocol(k_cknna=k_cknna, k_knn=k_knn, n_phases=phases, knn_metric=knn_metric,
+    protocol = Protocol(k_cknna=k_cknna, k_knn=k_knn, n_phases=n_phases, knn_metric=knn_metric,
                         n_boot=n_boot, n_perm=n_perm, seed=seed)   # validates every value
     methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
     bad = [m for m in methods if m not in ("tsne", "umap", "pca")]

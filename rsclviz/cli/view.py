@@ -25,7 +25,7 @@ def view(
     spawn: Annotated[bool, typer.Option(
         "--spawn", help="open the native Rerun viewer (needs a display)")] = False,
     projection: Annotated[str, typer.Option(help="pca, umap or tsne (3-D, cached)")] = "pca",
-    phases: Annotated[int, typer.Option(help="task phases for the phase colouring")] = 32,
+    n_phases: Annotated[int, typer.Option("--phases", help="task phases for the phase colouring")] = 32,
     report: Annotated[Optional[Path], typer.Option(
         help="report.json of `rsclviz analyze`: metrics in the info panel")] = None,
     cameras: Annotated[Optional[str], typer.Option(
@@ -97,7 +97,7 @@ def view(
     if cams and ds is not None:
         for c in cams:
             ds.camera_key(c)  # one-line error for an unknown camera, before any work
-    kwargs = dict(dataset=ds, report=rep, projection=projection, n_phases=phases, seed=seed,
+    kwargs = dict(dataset=ds, report=rep, projection=projection, n_phases=n_phases, seed=seed,
                   cameras=cams, jpeg_quality=jpeg_quality, window=window)
     if sys.stderr.isatty():  # a status line while projecting / reading frames
         with make_progress(transient=True) as bar:

@@ -61,12 +61,12 @@ def generate(out: str | os.PathLike, args: GenerateArgs, *, workers: int = 2, pr
     out = Path(out)
     t0 = time.perf_counter()
     if workers < 1:
-        raise RsclvizError(f"--workers must be >= 1, got {workers}")
+        raise RsclvizError(f"workers must be >= 1, got {workers}")
     if workers > MAX_WORKERS:
-        raise RsclvizError(f"--workers must be <= {MAX_WORKERS} (the limit), got {workers}")
+        raise RsclvizError(f"workers must be <= {MAX_WORKERS} (the limit), got {workers}")
     check_output_dir(out)
     if out.is_file() or (out.is_dir() and any(out.iterdir()) and not overwrite):
-        raise RsclvizError(f"{out}: already exists (pass --overwrite to replace it)")
+        raise RsclvizError(f"{out}: already exists (pass `overwrite=True` to replace it)")
     specs: Sequence[EpisodeSpec | ReplaySpec]
     if args.replay_from is None:
         specs = plan_generation(args)
@@ -118,7 +118,7 @@ def dataset_meta(args: GenerateArgs) -> dict[str, Any]:
 def _replay_specs(out: Path, args: GenerateArgs) -> list[ReplaySpec]:
     src = Path(args.replay_from)
     if src.resolve() == out.resolve():
-        raise RsclvizError(f"{out}: --out must differ from --replay-from")
+        raise RsclvizError(f"{out}: `out` must differ from `replay_from`")
     ds = open_dataset(src)
     indices = ds.episode_indices
     if not indices:

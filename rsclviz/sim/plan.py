@@ -74,29 +74,29 @@ def make_args(*, preset: str | None, episodes: int | None, tasks: str | None, fa
               image_size: int, seed: int, replay_from: str | None) -> GenerateArgs:
     """Validate the CLI options (RsclvizError, one line, for anything wrong)."""
     if preset is not None and preset not in PRESETS:
-        raise RsclvizError(f"--preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+        raise RsclvizError(f"preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     if replay_from is not None and (preset is not None or tasks is not None):
-        raise RsclvizError("--preset and --tasks do not apply with --replay-from "
+        raise RsclvizError("`preset` and `tasks` do not apply with `replay_from` "
                            "(the episodes and tasks come from the source dataset)")
     if episodes is not None and episodes < 1:
-        raise RsclvizError(f"--episodes must be >= 1, got {episodes}")
+        raise RsclvizError(f"episodes must be >= 1, got {episodes}")
     if not MIN_IMAGE <= image_size <= MAX_IMAGE:
-        raise RsclvizError(f"--image-size must be in {MIN_IMAGE}..{MAX_IMAGE}, got {image_size}")
+        raise RsclvizError(f"image_size must be in {MIN_IMAGE}..{MAX_IMAGE}, got {image_size}")
     if seed < 0:
-        raise RsclvizError(f"--seed must be >= 0, got {seed}")
+        raise RsclvizError(f"seed must be >= 0, got {seed}")
 
     if seed > MAX_SEED:
-        raise RsclvizError(f"--seed must be <= {MAX_SEED} (the limit), got {seed}")
+        raise RsclvizError(f"seed must be <= {MAX_SEED} (the limit), got {seed}")
     task_list = parse_list(tasks, "tasks") or list(TASK_NAMES)
     for t in task_list:
         if t not in TASK_NAMES:
-            raise RsclvizError(f"--tasks: unknown task {t!r} (choose from {', '.join(TASK_NAMES)})")
+            raise RsclvizError(f"tasks: unknown task {t!r} (choose from {', '.join(TASK_NAMES)})")
     try:
         fam_list = [family_id(f) for f in parse_list(families, "families")] or list(range(len(FAMILIES)))
     except RsclvizError as e:
-        raise RsclvizError(f"--families: {e}") from None
+        raise RsclvizError(f"families: {e}") from None
     if len(set(fam_list)) != len(fam_list):
-        raise RsclvizError(f"--families: a family is listed twice in {families!r}")
+        raise RsclvizError(f"families: a family is listed twice in {families!r}")
     if replay_from is None:
         preset = preset or "quick"
         episodes = episodes if episodes is not None else PRESETS[preset]["episodes"]
@@ -165,7 +165,7 @@ def plan_replay(args: GenerateArgs, source_tasks: Sequence[str], source_indices:
     assert args.replay_from is not None
     n = len(source_indices) if args.episodes is None else args.episodes
     if n > len(source_indices):
-        raise RsclvizError(f"--episodes {n}: {args.replay_from} has only {len(source_indices)} episodes")
+        raise RsclvizError(f"episodes must be <= {len(source_indices)} ({args.replay_from} has only that many), got {n}")
     fams = assign_families(source_tasks[:n], args.families)
     return [ReplaySpec(index=i, source=args.replay_from, source_index=int(source_indices[i]),
                        task=source_tasks[i], family=fams[i], variant=episode_variant(args.seed, i),

@@ -61,7 +61,7 @@ class FeatureCache:
     status: str
 
     @classmethod
-    def open_or_build(cls, ds, backbone, root: str | os.PathLike, batch: int = 128,
+    def open_or_build(cls, ds, backbone, root: str | os.PathLike, batch_size: int = 128,
                       progress: bool = False, build: bool = True) -> "FeatureCache":
         """Open the cache for (dataset, backbone) under `root`, building it when missing or bad.
         With build=False a missing or bad cache raises instead (used by non-zero ranks)."""
@@ -73,7 +73,7 @@ class FeatureCache:
         if not build:
             raise RsclvizError(f"{path}: feature cache unusable ({why})")
         status = "built" if why == "missing" else f"rebuilt: {why}"
-        cls.build(ds, backbone, path, key, batch=batch, progress=progress)
+        cls.build(ds, backbone, path, key, batch_size=batch_size, progress=progress)
         again = cls._check(path, key)
         if again is not None:
             raise RsclvizError(f"{path}: feature cache still invalid after rebuilding ({again})")
@@ -114,7 +114,7 @@ class FeatureCache:
                    meta["key"], status)
 
     @staticmethod
-    def build(ds, backbone, path: Path, key: str, batch: int = 128, progress: bool = False) -> None:
+    def build(ds, backbone, path: Path, key: str, batch_size: int = 128, progress: bool = False) -> None:
         """Encode every frame (all cameras in the backbone's order) and write the cache atomically."""
         cams = list(backbone.cameras)
         missing = [c for c in cams if c not in ds.cameras]
@@ -133,9 +133,9 @@ class FeatureCache:
                 for i in track(ds.episode_indices, "feature cache", enabled=progress):
                     ep = ds.load_episode(i, images=True, cameras=cams)
                     imgs = np.stack([ep.images[c] for c in cams], axis=1)     # [T, V, H, W, 3]
-                    for s in range(0, ep.length, batch):
-                        out = backbone.encode(torch.from_numpy(imgs[s:s + batch]),
-                                              [ep.task] * len(imgs[s:s + batch]))
+                    for s in range(0, ep.length, batch_size):
+                        out = backbone.encode(torch.from_numpy(imgs[s:s + batch_size]),
+                                              [ep.task] * len(imgs[s:s + batch_size]))
                         k = out.tokens.shape[0]
                         tokens[at:at + k] = out.tokens.numpy()
                         rows[at:at + k, 0] = i

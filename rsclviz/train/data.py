@@ -27,14 +27,14 @@ from rsclviz.errors import RsclvizError
 STATE_KEY, ACTION_KEY = "observation.state", "action"
 
 
-def global_rows(step: int, batch: int, n: int, seed: int) -> np.ndarray:
+def global_rows(step: int, batch_size: int, n: int, seed: int) -> np.ndarray:
     """Sample indices of the global batch for 1-based `step`."""
-    if n < batch:
-        raise RsclvizError(f"dataset has {n} frames, fewer than the batch size {batch}")
-    per_epoch = n // batch
+    if n < batch_size:
+        raise RsclvizError(f"dataset has {n} frames, fewer than the batch size {batch_size}")
+    per_epoch = n // batch_size
     epoch, k = divmod(step - 1, per_epoch)
     perm = np.random.default_rng([seed, epoch, 0x5eed]).permutation(n)
-    return perm[k * batch:(k + 1) * batch]
+    return perm[k * batch_size:(k + 1) * batch_size]
 
 
 @dataclass

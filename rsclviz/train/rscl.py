@@ -70,13 +70,13 @@ def soft_dtw_divergence(x: torch.Tensor, gamma: float) -> torch.Tensor:
 @torch.no_grad()
 def soft_targets(kind: str, beta: float = 1.0, state: torch.Tensor | None = None,
                  next_action: torch.Tensor | None = None, action_seq: torch.Tensor | None = None,
-                 gamma: float = 10.0, batch: int | None = None) -> torch.Tensor:
+                 gamma: float = 10.0, batch_size: int | None = None) -> torch.Tensor:
     """Soft targets w [B, B] (no gradient). Inputs are normalised: state [B, S],
     next_action [B, A], action_seq [B, H, A]."""
     if kind == "none":
-        if batch is None:
-            batch = next(t.shape[0] for t in (state, next_action, action_seq) if t is not None)
-        return torch.eye(batch)
+        if batch_size is None:
+            batch_size = next(t.shape[0] for t in (state, next_action, action_seq) if t is not None)
+        return torch.eye(batch_size)
     if kind == "state":
         dist = torch.cdist(state.double(), state.double()).float()
     elif kind == "next_action":

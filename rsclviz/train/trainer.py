@@ -180,7 +180,7 @@ def _run_config(out: Path, cfg: TrainConfig, resume: bool,
     refuses an OUT that already holds one; a resumed run takes its saved config."""
     ck_dir = ckpt.latest_checkpoint(out) if out.is_dir() else None
     if not resume and out.is_dir() and (ck_dir is not None or (out / "metrics.jsonl").exists()):
-        raise RsclvizError(f"{out}: a run already exists there (pass --resume to continue it)")
+        raise RsclvizError(f"{out}: a run already exists there (pass `resume=True` to continue it)")
     if ck_dir is None:
         return cfg, None
     cfg = ckpt.read_config(ck_dir / ckpt.CONFIG)[1]
@@ -321,7 +321,7 @@ def _step(step: int, model: nn.Module, vla: VLA, opt, tdata: TrainData, cfg: Tra
         w = soft_targets(cfg.soft_target, cfg.beta, state=vla.state_norm(bg["state"]),
                          next_action=vla.action_norm(bg["next_action"]),
                          action_seq=vla.action_norm(bg["actions"]), gamma=cfg.dtw_gamma,
-                         batch=cfg.batch_size)
+                         batch_size=cfg.batch_size)
         l_rscl = rscl_loss(zg, zag, w, cfg.tau)   # per-anchor mean: logged, vs its floor
         h_w = float(-(w * torch.log(w.clamp_min(1e-30))).sum(1).mean())   # L_RSCL's floor
         scale = float(zg.shape[0]) if cfg.rscl_reduction == "sum" else 1.0

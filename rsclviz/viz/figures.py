@@ -53,7 +53,7 @@ FIGURE_MODULES = {"matplotlib": "matplotlib", "tsne": "openTSNE", "umap": "umap"
 
 def require_figure_dependencies(methods: tuple[str, ...]) -> None:
     """Import what the figures will need now, so a missing library fails before any work or
-    output (RsclvizError naming the package and --no-figures)."""
+    output (RsclvizError naming the package and `figures=False`)."""
     import importlib
 
     wanted = ["matplotlib"] + [m for m in methods if m in FIGURE_MODULES]
@@ -65,8 +65,8 @@ def require_figure_dependencies(methods: tuple[str, ...]) -> None:
             pkg = {"openTSNE": "openTSNE", "umap": "umap-learn"}.get(module, module)
             what = "figures need" if key == "matplotlib" else f"{key} figures need"
             raise RsclvizError(f"{what} {pkg}, which cannot be imported here ({e}); install it "
-                               "(pip install " + pkg + ") or pass --no-figures"
-                               + ("" if key == "matplotlib" else " or --projections without it")) from None
+                               "(pip install " + pkg + ") or pass `figures=False`"
+                               + ("" if key == "matplotlib" else " or `projections` without it")) from None
 
 
 def _save(fig, path: Path) -> list[Path]:
@@ -226,4 +226,4 @@ def task_rows(bundle, task: str | None) -> np.ndarray:
         return np.flatnonzero(bundle.task == task)
     if task.lstrip("-").isdigit() and np.any(groups == int(task)):
         return np.flatnonzero(groups == int(task))
-    raise RsclvizError(f"--figure-task {task!r}: no such task or group in {bundle.source or 'bundle'}")
+    raise RsclvizError(f"figure_task: {task!r} is no task or group in {bundle.source or 'bundle'}")

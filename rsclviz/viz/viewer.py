@@ -250,8 +250,8 @@ def spawn_recording(data: ViewData, port: int = 9876) -> None:
     0.0.0.0 default: the whole recording to every interface), so it is started here with the
     bundled CLI (`rsclviz.viz.serve.start_viewer`); it stays open after this returns."""
     if not has_display():
-        raise RsclvizError("--spawn needs a display (DISPLAY/WAYLAND_DISPLAY are not set); "
-                           "use --save FILE.rrd or --serve instead")
+        raise RsclvizError("`spawn=True` needs a display (DISPLAY/WAYLAND_DISPLAY are not set); "
+                           "use `save='FILE.rrd'` or `serve=True` instead")
     from rsclviz.viz.rerun_compat import connect_grpc
     from rsclviz.viz.serve import start_viewer
 

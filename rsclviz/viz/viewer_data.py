@@ -182,7 +182,7 @@ def load_report(path: str | os.PathLike) -> dict:
     """A report.json written by `rsclviz analyze` (RsclvizError when unreadable)."""
     path = Path(path)
     if not path.is_file():
-        raise RsclvizError(f"{path}: no such report (--report)")
+        raise RsclvizError(f"{path}: no such report (`report`)")
     try:
         report = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
@@ -271,7 +271,7 @@ def _read_cameras(dataset: Any, episode: np.ndarray, frame: np.ndarray, cameras:
     if missing:
         span = f"{min(have)}..{max(have)}" if have else "none"
         raise RsclvizError(f"{dataset.root}: has no episode {missing[0]} that the bundle refers "
-                           f"to (dataset episodes {span}); --data must be the bundle's dataset")
+                           f"to (dataset episodes {span}); `dataset` must be the bundle's dataset")
     out: dict[str, list[bytes]] = {c: [b""] * len(episode) for c in cameras}
     bounds = np.flatnonzero(np.diff(episode)) + 1
     segments = np.split(np.arange(len(episode)), bounds)
@@ -327,11 +327,11 @@ def _check(bundles: list[Bundle], n_phases: int, jpeg_quality: int, window: int,
     if not bundles:
         raise RsclvizError("view: no input bundles")
     if n_phases < 1:
-        raise RsclvizError(f"--phases must be >= 1, got {n_phases}")
+        raise RsclvizError(f"n_phases must be >= 1, got {n_phases}")
     if not 1 <= jpeg_quality <= 95:
-        raise RsclvizError(f"--jpeg-quality must be in 1..95, got {jpeg_quality}")
+        raise RsclvizError(f"jpeg_quality must be in 1..95, got {jpeg_quality}")
     if window < 1:
-        raise RsclvizError(f"--window must be >= 1, got {window}")
+        raise RsclvizError(f"window must be >= 1, got {window}")
     check_int("seed", seed, 0, MAX_SEED)   # before any projection
     widths = {b.states.shape[1] for b in bundles}
     if len(widths) != 1:
@@ -403,7 +403,7 @@ def _camera_frames(dataset: Any, cameras: list[str] | None, episode: np.ndarray,
     """camera -> JPEG of every union sample ({} without a dataset)."""
     if dataset is None:
         if cameras:
-            raise RsclvizError("--cameras needs --data (the dataset holding the camera frames)")
+            raise RsclvizError("`cameras` needs `dataset` (the dataset holding the camera frames)")
         return {}
     cam_list = list(dataset.cameras) if cameras is None else list(cameras)
     for c in cam_list:
