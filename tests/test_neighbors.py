@@ -62,3 +62,16 @@ def test_layout_and_row_order_do_not_change_the_graph():
     gp = knn_graph(x[perm], 10, "cosine", block=128)  # row i of x[perm] is row perm[i] of x
     assert np.array_equal(perm[gp.indices], g.indices[perm])
     assert np.array_equal(gp.scores, g.scores[perm])
+
+
+def test_default_tiles_of_large_n_give_the_same_graph():
+    """From N = 8192 the sweep uses 1024-row tiles (cache-sized, issue 13's speed fix); the graph
+    must not depend on it: saturated tanh features (the data of benchmarks/bench_cknna.py)."""
+    from rsclviz.metrics.neighbors import _default_block
+
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(9000, 10))
+    x = np.tanh(z @ rng.normal(size=(10, 24))) + 0.5 * rng.normal(size=(9000, 24))
+    assert _default_block(len(x)) == 1024 and _default_block(4415) == 512
+    g, g_one = knn_graph(x, 10, "cosine"), knn_graph(x, 10, "cosine", block=9000)
+    assert np.array_equal(g.indices, g_one.indices) and np.array_equal(g.scores, g_one.scores)

@@ -135,7 +135,7 @@ def knn_graph(
              (e.g. episode ids: cross-episode neighbours only).
     group    [N] ids, optional: j is a neighbour of i only when group[i] == group[j]
              (e.g. task groups).
-    block    rows per block of the float32 candidate search (default: ~N/8, 512..4096); the result does
+    block    rows per block of the float32 candidate search (default: 512, or 1024 from N = 8192); the result does
              not depend on it.
     prepared x is already prepared for `metric` (see `prepare`).
     """
@@ -219,8 +219,11 @@ def _mask_tile(s: torch.Tensor, i0: int, j0: int, ex, rs) -> None:
 
 
 def _default_block(n: int) -> int:
-    """Tile side: ~N/8 (diagonal tiles are computed whole: ~1/16 extra work), 512..4096."""
-    return int(min(4096, max(512, 1 << int(np.log2(max(1, n // 8))))))
+    """Tile side: 512 below N = 8192, else 1024. Every tile is read three to four times after its
+    product (mask, two compares, two scans), so it must stay in cache: at N = 100000, d = 256 vs
+    10 on 2 cores (2 MB L2 each), tiles of 4096 (64 MB) took 1.39x the similarity products of
+    both kernels, 2048 1.08x, 1024 0.92x (more hits per merge call), 512 1.23x (per-tile overhead)."""
+    return 512 if n < 8192 else 1024
 
 
 FLOOR = float(np.finfo(np.float32).min)  # finite: masked (-inf) entries never pass a threshold
