@@ -74,6 +74,34 @@ def test_backbone_save_load_roundtrip_and_corruption(tmp_path):
         load_backbone(tmp_path / "old.pt")
 
 
+def test_coordconv_backbone_sees_where_a_uniform_image_is_not_uniform(tmp_path):
+    """coords=True appends x, y planes: tokens of a uniform image then differ between grid cells
+    (without them only the zero padding at the border tells the cells apart); a saved config
+    keeps the flag, and one written before the flag existed loads as coords=False."""
+    import json
+
+    plain = Backbone(BackboneConfig.for_size("tiny", cameras=["x"], channels=(8,), grid=4))
+    coord = Backbone(BackboneConfig.for_size("tiny", cameras=["x"], channels=(8,), grid=4, coords=True))
+    assert coord.encoder.net[0].in_channels == 5 and plain.encoder.net[0].in_channels == 3
+    img = torch.full((1, 1, 32, 32, 3), 128, dtype=torch.uint8)
+    spread = {}
+    for name, bb in (("plain", plain), ("coord", coord)):
+        with torch.no_grad():
+            f = bb.encode_views(img[:, 0])[0]      # [16, d]: cells of a 4 x 4 grid
+        inner = f.reshape(4, 4, -1)[1:3, 1:3].reshape(4, -1)  # cells that touch no border
+        spread[name] = float((inner - inner[0]).abs().max())
+    assert spread["plain"] < 1e-6 < 1e-3 < spread["coord"]
+    save_backbone(coord, tmp_path / "c")
+    assert load_backbone(tmp_path / "c").cfg.coords is True
+    save_backbone(plain, tmp_path / "p")
+    meta = json.loads((tmp_path / "p" / "backbone.json").read_text())
+    del meta["config"]["coords"]
+    (tmp_path / "p" / "backbone.json").write_text(json.dumps(meta))
+    assert load_backbone(tmp_path / "p").cfg.coords is False
+    with pytest.raises(RsclvizError, match="coords must be true or false"):
+        BackboneConfig.for_size("tiny", coords="yes")
+
+
 def test_backbone_weights_error_without_a_message_is_one_line(tmp_path, monkeypatch):
     """Regression: the message was str(e).splitlines()[0], an IndexError for an exception with
     an empty message; multi-line messages are joined on one line."""

@@ -56,7 +56,8 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     for script, extra in (("knn_phase_table.py", []), ("representation_table.py", []),
                           ("cknna_figure.py", []), ("tsne_figure.py", ["--method", "pca"]),
                           ("ablation_augmentation.py", ["--steps", "2"]),
-                          ("object_probe.py", ["--scenes", "6", "--stride", "8"])):
+                          ("object_probe.py", ["--scenes", "6", "--stride", "8"]),
+                          ("learning_curve.py", ["--episodes", "1", "--tasks", "reach", "--workers", "1"])):
         r = subprocess.run([sys.executable, str(root / "analyses" / script), "--run", str(ref),
                             "--out", str(tmp_path / "analyses"), *extra],
                            capture_output=True, text=True, env=env, timeout=300)
@@ -65,6 +66,10 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     assert "| RS-CL |" in table and "paper" in table
     assert (tmp_path / "analyses" / "ablation_augmentation.md").read_text().count("cutoff") >= 4
     assert (tmp_path / "analyses" / "tsne" / "pca_progress.png").exists()
+    curve = json.loads((tmp_path / "analyses" / "learning_curve.json").read_text())["points"]
+    assert {(p["model"], p["step"]) for p in curve} == {("zero", 0), ("action_only-seed0", 6), ("rscl-seed0", 6)}
+    assert all(p["minutes"] > 0 for p in curve if p["model"] != "zero")
+    assert (tmp_path / "analyses" / "learning_curve.png").exists()
     probe = json.loads((tmp_path / "analyses" / "object_probe.json").read_text())
     assert [r[0] for r in probe["rows"]] == ["pre-trained backbone, all tokens",
                                              "action prediction only, adapter output h", "RS-CL, adapter output h"]

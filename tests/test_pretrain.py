@@ -61,6 +61,32 @@ def test_annotated_frames_are_deterministic_and_outside_every_dataset_seed():
         annotated_frames(0)
 
 
+def test_a_dead_render_worker_is_one_line(monkeypatch):
+    """A worker that dies (out of memory, or spawn re-importing a script without a main guard)
+    is a one-line error, not BrokenProcessPool's traceback."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    import rsclviz.sim.annotated as annotated
+
+    class DeadPool:
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def map(self, *a, **k):
+            raise BrokenProcessPool("A process in the process pool was terminated abruptly")
+
+    monkeypatch.setattr(annotated, "ProcessPoolExecutor", DeadPool)
+    with pytest.raises(RsclvizError, match="render worker process died") as e:
+        annotated_frames(3, image_size=16, per_scene=1, per_view=1, bank_rollouts=1, workers=2)
+    assert "\n" not in str(e.value)
+
+
 @pytest.mark.parametrize("task", ["reach", "pick_place", "open_door"])
 def test_relayout_draws_what_a_view_built_for_that_layout_draws(task):
     from rsclviz.sim.env import layout_rng

@@ -24,6 +24,7 @@ def pretrain_backbone_cmd(
                                                 "renders of fresh scenes: object positions)")] = "simclr",
     scenes: Annotated[Optional[int], typer.Option(help="grounding: annotated scenes to render (default: the size's)")] = None,
     workers: Annotated[int, typer.Option(help="grounding: render processes")] = 2,
+    coords: Annotated[bool, typer.Option(help="CoordConv: x, y input planes beside RGB")] = False,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -33,7 +34,8 @@ def pretrain_backbone_cmd(
     if (out / META).exists():
         raise RsclvizError(f"{out}: a backbone already exists there")
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
-                                threads=threads, objective=objective, scenes=scenes, workers=workers)
+                                threads=threads, objective=objective, scenes=scenes, workers=workers,
+                                coords=coords)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

@@ -35,7 +35,7 @@ from safetensors.torch import load_file, save_file
 
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_path, check_safetensors, file_sha256, read_json, refuse_pickle, write_json
-from rsclviz.validate import MAX_SEED, check_choice, check_int, check_number
+from rsclviz.validate import MAX_SEED, check_bool, check_choice, check_int, check_number
 from rsclviz.io import one_line
 
 WEIGHTS = "backbone.safetensors"
@@ -50,6 +50,8 @@ class BackboneConfig:
     image_size: int = 64        # frames are resized to image_size x image_size
     grid: int = 4               # grid x grid tokens per view
     channels: tuple[int, ...] = (16, 32, 64)
+    coords: bool = False        # CoordConv: x, y planes beside RGB (token features can carry
+                                # where in their cell an object is, which average pooling erases)
     text_tokens: int = 8
     vocab_buckets: int = 4096
     cameras: list[str] = field(default_factory=list)  # view order (set from the dataset)
@@ -94,6 +96,7 @@ class BackboneConfig:
         check_int("batch_size", self.batch_size, 2, self.MAX_BATCH, w)   # SimCLR needs negatives
         check_int("seed", self.seed, 0, MAX_SEED, w)
         check_choice("objective", self.objective, ("simclr", "grounding"), w)
+        check_bool("coords", self.coords, w)
         check_int("scenes", self.scenes, 1, 1_000_000, w)
         check_number("lr", self.lr, 0, open_lo=True, where=w)
         check_number("temperature", self.temperature, 0, open_lo=True, where=w)
@@ -142,12 +145,14 @@ def preprocess(images: torch.Tensor, size: int) -> torch.Tensor:
 
 class ConvEncoder(nn.Module):
     """[B, 3, S, S] -> tokens [B, grid^2, d]: stride-2 3x3 conv blocks (GroupNorm, GELU), a 1x1
-    conv to d, and average pooling to grid x grid."""
+    conv to d, and average pooling to grid x grid. With `coords` two planes holding each pixel's
+    x and y in [-1, 1] are appended to the input (Liu et al., 2018, CoordConv)."""
 
     def __init__(self, cfg: BackboneConfig):
         super().__init__()
         layers: list[nn.Module] = []
-        c_in = 3
+        c_in = 5 if cfg.coords else 3
+        self.coords = cfg.coords
         for c in cfg.channels:
             layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(min(8, c), c), nn.GELU()]
             c_in = c
@@ -156,6 +161,11 @@ class ConvEncoder(nn.Module):
         self.grid = cfg.grid
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.coords:
+            b, _, h, w = x.shape
+            ys = torch.linspace(-1.0, 1.0, h, dtype=x.dtype).view(1, 1, h, 1).expand(b, 1, h, w)
+            xs = torch.linspace(-1.0, 1.0, w, dtype=x.dtype).view(1, 1, 1, w).expand(b, 1, h, w)
+            x = torch.cat([x, xs, ys], dim=1)
         f = F.adaptive_avg_pool2d(self.net(x), self.grid)   # [B, d, g, g]
         return f.flatten(2).transpose(1, 2)                  # [B, g*g, d]
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -189,9 +190,13 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
     if workers == 1 or len(jobs) == 1:
         parts = [r for j in jobs for r in _render_scenes(j)]
     else:
-        with _worker_env(), ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                                                initializer=_init_worker, initargs=(os.getpid(),)) as pool:
-            parts = [r for rs in pool.map(_render_scenes, jobs) for r in rs]
+        try:
+            with _worker_env(), ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                                                    initializer=_init_worker, initargs=(os.getpid(),)) as pool:
+                parts = [r for rs in pool.map(_render_scenes, jobs) for r in rs]
+        except BrokenProcessPool:
+            raise RsclvizError("a render worker process died (out of memory, or a script without an "
+                               "`if __name__ == '__main__':` guard); try `workers=1`") from None
     return AnnotatedFrames(
         images=np.concatenate([p[0] for p in parts]),
         labels=np.concatenate([p[1] for p in parts]),

@@ -50,7 +50,7 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       steps: int | None = None, batch_size: int | None = None, seed: int = 0,
                       frame_stride: int = 1, progress: bool = True, threads: int = 1,
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
-                      scenes: int | None = None, workers: int = 2) -> dict[str, Any]:
+                      scenes: int | None = None, workers: int = 2, coords: bool = False) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -58,11 +58,12 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     grounding: on annotated frames of `scenes` fresh scenes (default: the size's
     preset) in the dataset's scene families and tasks, rendered with `workers` processes at the
     dataset's resolution; the dataset's own frames are not used.
-    `threads`: torch threads (1: steadier than 2 on a shared 2-core machine)."""
+    `threads`: torch threads (1: steadier than 2 on a shared 2-core machine); `coords`: the
+    CoordConv input (see `BackboneConfig.coords`)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
-    kw: dict[str, Any] = {"seed": seed, "objective": objective}
+    kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords}
     if steps is not None:
         kw["steps"] = steps
     if batch_size is not None:

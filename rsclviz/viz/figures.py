@@ -69,7 +69,7 @@ def require_figure_dependencies(methods: tuple[str, ...]) -> None:
                                + ("" if key == "matplotlib" else " or `projections` without it")) from None
 
 
-def _save(fig, path: Path) -> list[Path]:
+def save_figure(fig, path: Path) -> list[Path]:
     """Save PNG and PDF next to each other atomically; returns both paths."""
     out = []
     for ext in (".png", ".pdf"):
@@ -123,7 +123,7 @@ def trajectory_figure(panels: list[Panel], path: str | os.PathLike, color_by: st
         if sc is not None and color_by == "progress":
             cb = fig.colorbar(sc, ax=axes[0].tolist(), fraction=0.025, pad=0.02)
             cb.set_label("task progress")
-        paths = _save(fig, Path(path))
+        paths = save_figure(fig, Path(path))
         plt.close(fig)
     return paths
 
@@ -174,7 +174,7 @@ def measures_figure(report: dict, path: str | os.PathLike) -> list[Path]:
             ax.set_xticks(x)
             ax.set_xticklabels(names, rotation=20, ha="right")
         fig.tight_layout()
-        paths = _save(fig, Path(path))
+        paths = save_figure(fig, Path(path))
         plt.close(fig)
     return paths
 
