@@ -145,3 +145,20 @@ def test_objective_and_dataset_errors(tmp_path, make_dataset):
     with pytest.raises(RsclvizError, match="needs an rsclviz-generated dataset"):
         pretrain_backbone(data, tmp_path / "bb", size="tiny", objective="grounding", progress=False)
     assert not (tmp_path / "bb").exists()
+
+
+def test_photometric_jitter_changes_colours_not_positions():
+    from rsclviz.train.pretrain import photometric_jitter
+
+    x = torch.full((6, 2, 3, 16, 16), -0.6)
+    x[:, :, 0, 5, 9] = 0.9                     # one red dot per view
+    assert photometric_jitter(x, 0.0, torch.Generator().manual_seed(0)) is x
+    y = photometric_jitter(x, 1.0, torch.Generator().manual_seed(0))
+    again = photometric_jitter(x, 1.0, torch.Generator().manual_seed(0))
+    assert torch.equal(y, again) and y.shape == x.shape and y.abs().max() <= 1
+    assert not torch.allclose(y, x, atol=0.05)                       # colours moved
+    red = y[:, :, 0].flatten(2).argmax(dim=2)                        # [6, 2]
+    assert (red == 5 * 16 + 9).all()                                 # the dot did not
+    with pytest.raises(RsclvizError, match="jitter must be <= 2"):
+        from rsclviz.model.backbone import BackboneConfig
+        BackboneConfig.for_size("tiny", jitter=3.0)

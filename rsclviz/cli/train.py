@@ -25,6 +25,7 @@ def pretrain_backbone_cmd(
     scenes: Annotated[Optional[int], typer.Option(help="grounding: annotated scenes to render (default: the size's)")] = None,
     workers: Annotated[int, typer.Option(help="grounding: render processes")] = 2,
     coords: Annotated[bool, typer.Option(help="CoordConv: x, y input planes beside RGB")] = False,
+    jitter: Annotated[float, typer.Option(help="grounding: photometric jitter strength, 0..2 (0: off)")] = 0.0,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -35,7 +36,7 @@ def pretrain_backbone_cmd(
         raise RsclvizError(f"{out}: a backbone already exists there")
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
-                                coords=coords)
+                                coords=coords, jitter=jitter)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

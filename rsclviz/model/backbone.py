@@ -58,6 +58,7 @@ class BackboneConfig:
     # pre-training (rsclviz.train.pretrain): "simclr" or "grounding"
     objective: str = "simclr"
     scenes: int = 1500          # grounding: annotated scenes rendered (4 frames each)
+    jitter: float = 0.0         # grounding: photometric jitter strength (0: off; positions kept)
     proj_dim: int = 64          # simclr
     temperature: float = 0.2
     steps: int = 200
@@ -98,6 +99,7 @@ class BackboneConfig:
         check_choice("objective", self.objective, ("simclr", "grounding"), w)
         check_bool("coords", self.coords, w)
         check_int("scenes", self.scenes, 1, 1_000_000, w)
+        check_number("jitter", self.jitter, 0, 2, where=w)
         check_number("lr", self.lr, 0, open_lo=True, where=w)
         check_number("temperature", self.temperature, 0, open_lo=True, where=w)
         return self

@@ -10,6 +10,8 @@
   regresses each task object's world position (masked MSE). Linear, so that the positions are
   linear in the frozen tokens, as a probe or the adapter reads them. The head is saved next to
   the backbone (`grounding_head.safetensors`) so the tokens' object read-out can be checked.
+  Optional colour-only augmentation (`jitter`, `photometric_jitter`): pixels stay in place, so
+  the position labels stay true.
 
     summary = pretrain_backbone("data/quick", "backbones/quick", objective="grounding")
 """
@@ -50,7 +52,8 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       steps: int | None = None, batch_size: int | None = None, seed: int = 0,
                       frame_stride: int = 1, progress: bool = True, threads: int = 1,
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
-                      scenes: int | None = None, workers: int = 2, coords: bool = False) -> dict[str, Any]:
+                      scenes: int | None = None, workers: int = 2, coords: bool = False,
+                      jitter: float = 0.0) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -59,11 +62,12 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     preset) in the dataset's scene families and tasks, rendered with `workers` processes at the
     dataset's resolution; the dataset's own frames are not used.
     `threads`: torch threads (1: steadier than 2 on a shared 2-core machine); `coords`: the
-    CoordConv input (see `BackboneConfig.coords`)."""
+    CoordConv input (see `BackboneConfig.coords`); `jitter`: grounding's colour-only augmentation
+    strength (`photometric_jitter`)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
-    kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords}
+    kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords, "jitter": jitter}
     if steps is not None:
         kw["steps"] = steps
     if batch_size is not None:
@@ -262,6 +266,23 @@ def grounding_head(cfg: BackboneConfig, n_views: int) -> nn.Linear:
     return nn.Linear(n_views * cfg.tokens_per_view() * cfg.d, LABEL_DIM)
 
 
+def photometric_jitter(x: torch.Tensor, strength: float, g: torch.Generator) -> torch.Tensor:
+    """Colour-only augmentation of views [B, V, 3, S, S] in [-1, 1] (every pixel stays where it
+    is, so object positions keep their labels): per view a brightness offset and contrast
+    (+-0.2 strength), a gain per channel (+-0.1 strength), pixel noise (0.03 strength)."""
+    if strength <= 0:
+        return x
+    u = lambda *s: torch.rand(*s, generator=g) * 2 - 1  # noqa: E731
+    b, v = x.shape[:2]
+    bright = 0.2 * strength * u(b, v, 1, 1, 1)
+    contrast = 1 + 0.2 * strength * u(b, v, 1, 1, 1)
+    gain = 1 + 0.1 * strength * u(b, v, 3, 1, 1)
+    mean = x.mean(dim=(2, 3, 4), keepdim=True)
+    y = ((x - mean) * contrast + mean) * gain + bright
+    y = y + 0.03 * strength * torch.randn(y.shape, generator=g)
+    return y.clamp(-1, 1)
+
+
 def image_features(model: Backbone, x: torch.Tensor) -> torch.Tensor:
     """Preprocessed views [B, V, 3, S, S] -> flattened image tokens [B, V * grid^2 * d] (no text, no
     position code: what the head reads)."""
@@ -312,9 +333,11 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
     g = np.random.default_rng(seed)
     as_input = lambda idx: x[idx].float().div_(127.5).sub_(1.0)  # noqa: E731
 
+    gj = torch.Generator().manual_seed(seed + 0x717)
+
     def loss_fn() -> torch.Tensor:
         idx = g.choice(tr, cfg.batch_size)
-        p = head(image_features(model, as_input(idx)))
+        p = head(image_features(model, photometric_jitter(as_input(idx), cfg.jitter, gj)))
         return ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
 
     params = list(model.encoder.parameters()) + list(head.parameters())
