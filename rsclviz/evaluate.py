@@ -278,6 +278,9 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
     check_int("workers", workers, 1, MAX_WORKERS)
     check_int("batch", batch, 1, MAX_BATCH)
     check_int("episodes", episodes, 1, MAX_EPISODES)
+    check_int("seed", seed, 0, MAX_SEED)
+    if not 1 <= execute <= 16:
+        raise RsclvizError(f"execute must be in 1..16, got {execute}")
     if record_rrd is not None:
         check_output_file(record_rrd)
     if run != "zero":
@@ -285,14 +288,6 @@ def evaluate(run: str | os.PathLike, task: str, episodes: int = 50, families: tu
         size = image_size or _trained_image_size(pol.info)
     else:
         size = image_size or 96
-    if not 1 <= execute <= 16:
-        raise RsclvizError(f"execute must be in 1..16, got {execute}")
-    if batch < 1:
-        raise RsclvizError(f"batch must be >= 1, got {batch}")
-    if seed < 0:
-        raise RsclvizError(f"seed must be >= 0, got {seed}")
-    if seed > MAX_SEED:
-        raise RsclvizError(f"seed must be <= {MAX_SEED} (the limit), got {seed}")
     if states_from is None:
         specs = eval_episodes(task, episodes, tuple(families), seed, held_out)
     else:

@@ -35,7 +35,7 @@ from rsclviz.sim.rollout import (FEATURE_DOCS, FEATURE_NAMES, FPS, ROBOT_TYPE, E
                                  check_replayable, generate_episode, replay_episode)
 from rsclviz.sim.scenes import FAMILIES
 from rsclviz.sim.tasks import TASKS
-from rsclviz.validate import MAX_WORKERS
+from rsclviz.validate import MAX_WORKERS, check_int
 
 # Environment of the spawned workers: one rasteriser thread each (images are tiny; several
 # workers share the cores), EGL when there is no display.
@@ -60,10 +60,7 @@ def generate(out: str | os.PathLike, args: GenerateArgs, *, workers: int = 2, pr
     """Make (or finish) the dataset `out` described by `args`."""
     out = Path(out)
     t0 = time.perf_counter()
-    if workers < 1:
-        raise RsclvizError(f"workers must be >= 1, got {workers}")
-    if workers > MAX_WORKERS:
-        raise RsclvizError(f"workers must be <= {MAX_WORKERS} (the limit), got {workers}")
+    check_int("workers", workers, 1, MAX_WORKERS)
     check_output_dir(out)
     if out.is_file() or (out.is_dir() and any(out.iterdir()) and not overwrite):
         raise RsclvizError(f"{out}: already exists (pass `overwrite=True` to replace it)")

@@ -23,7 +23,7 @@ from rsclviz.sim.model import CAMERAS
 from rsclviz.sim.rollout import EpisodeSpec
 from rsclviz.sim.scenes import FAMILIES, family_id
 from rsclviz.sim.tasks import TASK_NAMES
-from rsclviz.validate import MAX_SEED
+from rsclviz.validate import MAX_SEED, check_int
 
 PRESETS: dict[str, dict[str, Any]] = {
     # a few dozen episodes: the demo pipeline and tests (each task in each family twice)
@@ -82,11 +82,7 @@ def make_args(*, preset: str | None, episodes: int | None, tasks: str | None, fa
         raise RsclvizError(f"episodes must be >= 1, got {episodes}")
     if not MIN_IMAGE <= image_size <= MAX_IMAGE:
         raise RsclvizError(f"image_size must be in {MIN_IMAGE}..{MAX_IMAGE}, got {image_size}")
-    if seed < 0:
-        raise RsclvizError(f"seed must be >= 0, got {seed}")
-
-    if seed > MAX_SEED:
-        raise RsclvizError(f"seed must be <= {MAX_SEED} (the limit), got {seed}")
+    check_int("seed", seed, 0, MAX_SEED)
     task_list = parse_list(tasks, "tasks") or list(TASK_NAMES)
     for t in task_list:
         if t not in TASK_NAMES:
