@@ -1,12 +1,13 @@
 """`rsclviz pipeline`: reproduce the paper's representation analysis from nothing.
 
-    generate data -> pre-train backbone -> (feature cache) -> train action-only and RS-CL models
-    (same data, seed, steps) -> extract bundles -> analyze -> report + figures (+ Rerun recording)
+    generate data -> pre-train backbone -> (feature cache) -> train an action-only model and an
+    RS-CL model per loss reduction (same data, seed, steps) -> extract bundles -> analyze ->
+    report + figures (+ Rerun recording)
 
 Every stage writes its outputs atomically and records a stamp (`OUT/.stages/<stage>.json`: the
 hash of its inputs and parameters). A stage whose outputs exist with a matching stamp is
 skipped, so a killed pipeline resumes where it stopped (training itself resumes from its last
-checkpoint). With several seeds, each seed trains its own pair of models on the same data and
+checkpoint). With several seeds, each seed trains its own models on the same data and
 backbone, and the report gives mean and spread per representation.
 """
 
@@ -43,6 +44,12 @@ from rsclviz.viz.viewer import save_recording
 from rsclviz.viz.viewer_data import prepare
 
 PRESETS = ("quick", "paper")
+# The models a seed trains, by RS-CL reduction: kind (run and bundle names), report row, the
+# TrainConfig fields the pipeline sets. "mean" averages L_RS-CL over the anchors (the trainer's
+# default), "sum" sums it as the paper's equation is written (batch_size times stronger).
+ACTION_ONLY = ("action_only", "action prediction only", {"rscl": False})
+RSCL_MODELS = {"mean": ("rscl", "RS-CL", {"rscl": True, "rscl_reduction": "mean"}),
+               "sum": ("rscl_sum", "RS-CL (sum over anchors)", {"rscl": True, "rscl_reduction": "sum"})}
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,7 @@ class PipelineConfig:
     n_perm: int = 200
     generator_seed: int = 0
     eval_episodes: int = 0           # closed-loop episodes per task and model (0: no evaluation)
+    rscl_reductions: tuple[str, ...] = ("mean",)   # one RS-CL model per reduction (RSCL_MODELS)
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -71,9 +79,11 @@ class PipelineConfig:
         if self.backbone_objective not in ("simclr", "grounding"):
             raise RsclvizError(f"backbone_objective must be simclr or grounding, got {self.backbone_objective!r}")
         if self.train_settings:
-            fixed = {"seed", "rscl"} & {k for k, _ in self.train_settings}
+            fixed = {"seed", "rscl", "rscl_reduction"} & {k for k, _ in self.train_settings}
             if fixed:
-                raise RsclvizError(f"train_settings: {', '.join(sorted(fixed))} are set by the pipeline")
+                raise RsclvizError(f"train_settings: {', '.join(sorted(fixed))} "
+                                   f"{'is' if len(fixed) == 1 else 'are'} set by the pipeline"
+                                   + (" (choose it with `rscl_reductions`)" if "rscl_reduction" in fixed else ""))
             TrainConfig.for_size(self.size, **dict(self.train_settings))  # checked before any work
         if not self.seeds:
             raise RsclvizError("seeds: give at least one seed")
@@ -87,6 +97,11 @@ class PipelineConfig:
             if getattr(self, name) is not None:
                 check_int(name, getattr(self, name), 1, hi)
         check_int("n_perm", self.n_perm, 1)
+        if not self.rscl_reductions or len(set(self.rscl_reductions)) != len(self.rscl_reductions):
+            raise RsclvizError(f"rscl_reductions: give each of {', '.join(RSCL_MODELS)} at most once, "
+                               f"at least one, got {list(self.rscl_reductions)}")
+        for r in self.rscl_reductions:
+            check_choice("rscl_reductions", r, tuple(RSCL_MODELS))
         check_int("eval_episodes", self.eval_episodes, 0)
         for m in self.projections:
             check_choice("projections", m, ("tsne", "umap", "pca"))
@@ -105,6 +120,10 @@ class PipelineConfig:
         return make_args(preset=None if self.episodes else self.preset, episodes=self.episodes,
                          tasks=self.tasks, families=None, image_size=self.image_size,
                          seed=self.generator_seed, replay_from=None)
+
+    def models(self) -> list[tuple[str, str, dict[str, Any]]]:
+        """(kind, report row, pipeline-set TrainConfig fields) of the models each seed trains."""
+        return [ACTION_ONLY] + [RSCL_MODELS[r] for r in self.rscl_reductions]
 
     @property
     def extract_stride(self) -> int:
@@ -232,13 +251,13 @@ def _backbone_stage(job: _Job, data: Path, gen_inputs: dict) -> tuple[Path, dict
 
 
 def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> dict[tuple[str, int], Path]:
-    """OUT/runs/<kind>-seed<s>: an action-only and an RS-CL model per seed."""
+    """OUT/runs/<kind>-seed<s>: an action-only model and one RS-CL model per reduction per seed."""
     cfg, out = job.cfg, job.out
     runs: dict[tuple[str, int], Path] = {}
     for seed in cfg.seeds:
-        for kind, rscl in (("action_only", False), ("rscl", True)):
+        for kind, _, fields in cfg.models():
             run = out / "runs" / f"{kind}-seed{seed}"
-            overrides: dict[str, Any] = {**dict(cfg.train_settings), "rscl": rscl, "seed": seed}
+            overrides: dict[str, Any] = {**dict(cfg.train_settings), **fields, "seed": seed}
             if cfg.steps is not None:
                 overrides["steps"] = cfg.steps
             tcfg = TrainConfig.for_size(cfg.size, **overrides)
@@ -256,14 +275,13 @@ def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> 
 
 
 def _extraction_stages(job: _Job, ds, runs: dict, gen_inputs: dict) -> tuple[dict[int, list[tuple[str, Path]]], Path]:
-    """OUT/bundles: per seed the backbone, action-only and RS-CL bundles (report row name,
+    """OUT/bundles: per seed the backbone bundle and one per trained model (report row name,
     path), and the ground-truth state reference."""
     cfg, stride, bundle_dir = job.cfg, job.cfg.extract_stride, job.out / "bundles"
     named: dict[int, list[tuple[str, Path]]] = {}
     for seed in cfg.seeds:
-        rows = [("pre-trained backbone", "backbone", runs[("action_only", seed)], "backbone"),
-                ("action prediction only", "action_only", runs[("action_only", seed)], "adapter"),
-                ("RS-CL", "rscl", runs[("rscl", seed)], "adapter")]
+        rows = [("pre-trained backbone", "backbone", runs[("action_only", seed)], "backbone")]
+        rows += [(title, kind, runs[(kind, seed)], "adapter") for kind, title, _ in cfg.models()]
         named[seed] = []
         for title, key, run, layer in rows:
             path = bundle_dir / f"{key}-seed{seed}.npz"
@@ -317,7 +335,7 @@ def _report(job: _Job, ds, runs: dict, bundles: dict[int, list[Bundle]], phases:
     cfg = job.cfg
     per_seed = {seed: build_report(bundles[seed], protocol, phases=phases[seed]) for seed in cfg.seeds}
     report = per_seed[cfg.seeds[0]] if len(cfg.seeds) == 1 else aggregate_seeds(per_seed)
-    titles = {"action_only": "action prediction only", "rscl": "RS-CL"}
+    titles = {kind: title for kind, title, _ in cfg.models()}
     for row in report["representations"]:
         for kind, title in titles.items():
             if row["name"] == title and kind in evals:

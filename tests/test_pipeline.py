@@ -74,6 +74,23 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     assert [r[0] for r in probe["rows"]] == ["pre-trained backbone, all tokens",
                                              "action prediction only, adapter output h", "RS-CL, adapter output h"]
 
+    # a second RS-CL reduction adds one model per seed: the others' stages are reused
+    both = subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(ref), *TINY,
+                           "--rscl-reductions", "mean,sum"], capture_output=True, text=True, env=env, timeout=300)
+    assert both.returncode == 0, both.stderr[-2000:]
+    assert "[skip] train-rscl-seed0" in both.stderr and "[run]  train-rscl_sum-seed0" in both.stderr
+    assert "[run]  extract-rscl-seed0" not in both.stderr and "[run]  eval-rscl_sum-seed0" in both.stderr
+    rep2 = json.loads((ref / "report.json").read_text())
+    assert [r["name"] for r in rep2["representations"]] == names[:3] + ["RS-CL (sum over anchors)", names[3]]
+    assert rep2["representations"][:3] == rep["representations"][:3]
+    cfg_sum = json.loads((ref / "runs" / "rscl_sum-seed0" / "config.json").read_text())["config"]
+    cfg_mean = json.loads((ref / "runs" / "rscl-seed0" / "config.json").read_text())["config"]
+    assert (cfg_sum["rscl_reduction"], cfg_mean["rscl_reduction"], cfg_sum["rscl"]) == ("sum", "mean", True)
+    assert {k: v for k, v in cfg_sum.items() if k != "rscl_reduction"} == {
+        k: v for k, v in cfg_mean.items() if k != "rscl_reduction"}
+    assert rep2["representations"][3]["success"]["episodes"] == 2
+    assert "| RS-CL (sum over anchors) |" in (ref / "report.md").read_text()
+
     # kill a fresh pipeline as soon as its first training stage has finished, then resume
     out = tmp_path / "killed"
     p = subprocess.Popen([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *TINY],
@@ -100,18 +117,30 @@ def test_pipeline_bad_arguments(tmp_path, capsys):
     assert "--preset must be one of" in capsys.readouterr().err
     assert main(["pipeline", "--out", str(tmp_path / "p"), "--seeds", "0,0"]) == 2
     assert "duplicate" in capsys.readouterr().err
+    assert main(["pipeline", "--out", str(tmp_path / "p"), "--rscl-reductions", "mean,max"]) == 2
+    assert "--rscl-reductions must be one of mean, sum, got 'max'" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
 
 
 def test_train_settings_and_backbone_objective_are_checked_before_any_work(tmp_path):
     from rsclviz.errors import RsclvizError
     from rsclviz.pipeline import PipelineConfig
 
-    cfg = PipelineConfig(size="tiny", train_settings=(("lr", 1e-3), ("rscl_reduction", "sum")))
+    cfg = PipelineConfig(size="tiny", train_settings=(("lr", 1e-3), ("steps", 3)))
     assert dict(cfg.train_settings)["lr"] == 1e-3
-    with pytest.raises(RsclvizError, match="seed are set by the pipeline"):
+    with pytest.raises(RsclvizError, match="seed is set by the pipeline"):
         PipelineConfig(train_settings=(("seed", 3),))
-    with pytest.raises(RsclvizError, match="rscl_reduction must be 'mean' or 'sum'"):
-        PipelineConfig(train_settings=(("rscl_reduction", "max"),))
+    with pytest.raises(RsclvizError, match="rscl, seed are set by the pipeline"):
+        PipelineConfig(train_settings=(("seed", 3), ("rscl", False)))
+    # the reduction is chosen per RS-CL model (rscl_reductions), not for all models at once
+    with pytest.raises(RsclvizError, match=r"rscl_reduction is set by the pipeline \(choose it with `rscl_reductions`\)"):
+        PipelineConfig(train_settings=(("rscl_reduction", "sum"),))
+    assert [k for k, _, _ in PipelineConfig(rscl_reductions=("sum", "mean")).models()] == ["action_only", "rscl_sum", "rscl"]
+    with pytest.raises(RsclvizError, match="rscl_reductions must be one of mean, sum"):
+        PipelineConfig(rscl_reductions=("max",))
+    for bad in ((), ("mean", "mean")):
+        with pytest.raises(RsclvizError, match="rscl_reductions: give each of mean, sum at most once"):
+            PipelineConfig(rscl_reductions=bad)
     with pytest.raises(RsclvizError, match="backbone_objective must be simclr or grounding"):
         PipelineConfig(backbone_objective="mae")
     toml = tmp_path / "t.toml"

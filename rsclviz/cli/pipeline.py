@@ -1,4 +1,4 @@
-"""CLI: `rsclviz pipeline` (generate -> pre-train -> train x2 -> extract -> analyze)."""
+"""CLI: `rsclviz pipeline` (generate -> pre-train -> train action-only + RS-CL -> extract -> analyze)."""
 
 from __future__ import annotations
 
@@ -28,6 +28,9 @@ def pipeline(
     projections: Annotated[str, typer.Option(help="trajectory figures: tsne,umap,pca or none")] = "tsne,umap",
     workers: Annotated[int, typer.Option(help="generator and evaluation worker processes")] = 2,
     evaluate: Annotated[int, typer.Option(help="closed-loop episodes per task and model (0: skip)")] = 0,
+    rscl_reductions: Annotated[str, typer.Option(
+        help="RS-CL models per seed, by loss reduction over anchors: mean (default), sum (the "
+             "paper's equation as written), or mean,sum")] = "mean",
 ) -> None:
     """Reproduce the representation analysis end to end (resumable: rerun to continue)."""
     from rsclviz.pipeline import PipelineConfig, run_pipeline
@@ -46,7 +49,8 @@ def pipeline(
     cfg = PipelineConfig(train_settings=settings, preset=preset, seeds=seed_list, size=size, steps=steps,
                          pretrain_steps=pretrain_steps, backbone_objective=backbone_objective, stride=stride, episodes=episodes,
                          tasks=tasks, image_size=image_size, projections=methods,
-                         eval_episodes=evaluate)
+                         eval_episodes=evaluate,
+                         rscl_reductions=tuple(r.strip() for r in rscl_reductions.split(",") if r.strip()))
     report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True))
     typer.echo(render_markdown(report))
     typer.echo(f"wrote {out / 'report.md'}")
