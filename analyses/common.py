@@ -47,12 +47,15 @@ def pct(entry: dict | None) -> str:
 def write_markdown(path: Path, title: str, header: list[str], rows: list[list[str]], notes: list[str]) -> None:
     from rsclviz.io import write_text
 
-    lines = [f"# {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    lines += [""] + [f"- {n}" for n in notes]
+    lines = [f"# {title}", ""] + table_lines(header, rows) + [""] + [f"- {n}" for n in notes]
     write_text(path, "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"\nwrote {path}")
+
+
+def table_lines(header: list[str], rows: list[list[str]]) -> list[str]:
+    """A markdown table's lines."""
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
 
 
 def provenance(report: dict, run: Path) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -90,6 +91,15 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
         k: v for k, v in cfg_mean.items() if k != "rscl_reduction"}
     assert rep2["representations"][3]["success"]["episodes"] == 2
     assert "| RS-CL (sum over anchors) |" in (ref / "report.md").read_text()
+    r = subprocess.run([sys.executable, str(root / "analyses" / "rscl_seeds.py"), "--run", str(ref),
+                        "--out", str(tmp_path / "analyses")], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    seeds_json = json.loads((tmp_path / "analyses" / "rscl_seeds.json").read_text())
+    assert list(seeds_json["models"]) == ["action_only", "rscl", "rscl_sum"]
+    assert seeds_json["models"]["rscl_sum"]["success"]["0"]["reach"]["episodes"] == 1
+    assert "gap_ratio" in seeds_json["models"]["rscl_sum"]["optimisation"][0]
+    assert "gap_ratio" not in seeds_json["models"]["action_only"]["optimisation"][0]
+    assert re.search(r"\| RS-CL \(sum over anchors\) \| [01]/1 = [0-9.]+% \[", (tmp_path / "analyses" / "rscl_seeds.md").read_text())
 
     # kill a fresh pipeline as soon as its first training stage has finished, then resume
     out = tmp_path / "killed"
