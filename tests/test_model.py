@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -138,6 +140,39 @@ def test_pretraining_frames_are_strided_to_fit_the_memory_budget(tmp_path, make_
     assert s["frame_stride"] == 1 and s["frames"] == 2 * 2 * 40
     with pytest.raises(RsclvizError, match="even one frame per episode"):
         pretrain_backbone(data, tmp_path / "bb3", size="tiny", steps=1, progress=False, max_frame_bytes=per_step)
+
+
+def test_episode_positives_pair_frames_of_one_episode_and_camera(tmp_path, make_dataset):
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.model.backbone import META, load_backbone
+    from rsclviz.train.pretrain import _frame_groups, _load_frames, episode_partners, pretrain_backbone
+
+    data = make_dataset(tmp_path / "data", episodes=3, length=20, size=32)   # 2 cameras
+    ds = open_dataset(data)
+    frames, runs = _load_frames(ds, ds.cameras, 3), _frame_groups(ds, ds.cameras, 3)
+    assert runs.tolist() == [[7 * k, 7] for k in range(6)]                # ceil(20 / 3) per run
+    ep = ds.load_episode(2, images=True)
+    for c, (start, n) in zip(ds.cameras, runs[4:].tolist()):             # episode 2, both cameras
+        assert torch.equal(frames[start:start + n], torch.from_numpy(ep.images[c][::3]))
+    run_of = torch.repeat_interleave(torch.arange(len(runs)), runs[:, 1])
+    idx = torch.arange(len(frames)).repeat(200)
+    other = episode_partners(idx, runs, run_of, torch.Generator().manual_seed(0))
+    assert torch.equal(run_of[other], run_of[idx])                         # never another run
+    hits = torch.zeros(len(frames), len(frames)).index_put_((idx, other), torch.ones(len(idx)), accumulate=True)
+    same = run_of[:, None] == run_of[None, :]
+    assert (hits[same] > 0).all() and (hits[~same] == 0).all()             # every row of the run drawn
+    assert 200 / 7 * 0.5 < hits[same].min() and hits[same].max() < 200 / 7 * 1.7
+
+    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=2, batch_size=4, progress=False,
+                          positives="episode")
+    assert s["positives"] == "episode" and load_backbone(tmp_path / "bb").cfg.positives == "episode"
+    with pytest.raises(RsclvizError, match="positives must be one of frame, episode"):
+        pretrain_backbone(data, tmp_path / "bb2", size="tiny", steps=1, progress=False, positives="time")
+    # a backbone saved before the field existed was pre-trained with frame positives
+    meta = json.loads((tmp_path / "bb" / META).read_text())
+    del meta["config"]["positives"]
+    (tmp_path / "bb" / META).write_text(json.dumps(meta))
+    assert load_backbone(tmp_path / "bb").cfg.positives == "frame"
 
 
 def test_flow_matching_formulas():

@@ -26,6 +26,9 @@ def pretrain_backbone_cmd(
     workers: Annotated[int, typer.Option(help="grounding: render processes")] = 2,
     coords: Annotated[bool, typer.Option(help="CoordConv: x, y input planes beside RGB")] = False,
     jitter: Annotated[float, typer.Option(help="grounding: photometric jitter strength, 0..2 (0: off)")] = 0.0,
+    positives: Annotated[Optional[str], typer.Option(
+        help="simclr's positive pairs: frame (two augmentations of one frame) or episode (two frames "
+             "of one episode and camera; default: the size's preset)")] = None,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -36,7 +39,7 @@ def pretrain_backbone_cmd(
         raise RsclvizError(f"{out}: a backbone already exists there")
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
-                                coords=coords, jitter=jitter)
+                                coords=coords, jitter=jitter, positives=positives)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

@@ -38,6 +38,7 @@ from rsclviz.io import atomic_path, check_safetensors, file_sha256, read_json, r
 from rsclviz.validate import MAX_SEED, check_bool, check_choice, check_int, check_number
 from rsclviz.io import one_line
 
+POSITIVES = ("frame", "episode")
 WEIGHTS = "backbone.safetensors"
 META = "backbone.json"
 FORMAT = 1
@@ -57,6 +58,9 @@ class BackboneConfig:
     cameras: list[str] = field(default_factory=list)  # view order (set from the dataset)
     # pre-training (rsclviz.train.pretrain): "simclr" or "grounding"
     objective: str = "simclr"
+    positives: str = "frame"    # simclr: "frame" (two augmentations of one frame) or "episode"
+                                # (two frames of one episode and camera, colour-jittered: the
+                                # features lose what changes within an episode, the arm's pose)
     scenes: int = 1500          # grounding: annotated scenes rendered (4 frames each)
     jitter: float = 0.0         # grounding: photometric jitter strength (0: off; positions kept)
     proj_dim: int = 64          # simclr
@@ -97,6 +101,7 @@ class BackboneConfig:
         check_int("batch_size", self.batch_size, 2, self.MAX_BATCH, w)   # SimCLR needs negatives
         check_int("seed", self.seed, 0, MAX_SEED, w)
         check_choice("objective", self.objective, ("simclr", "grounding"), w)
+        check_choice("positives", self.positives, POSITIVES, w)
         check_bool("coords", self.coords, w)
         check_int("scenes", self.scenes, 1, 1_000_000, w)
         check_number("jitter", self.jitter, 0, 2, where=w)
@@ -260,6 +265,7 @@ def load_backbone(path: str | os.PathLike, cameras: list[str] | None = None):
             raise RsclvizError(f"{wpath}: weights do not match the sha256 in {META} (corrupt or replaced)")
         try:
             c = dict(meta["config"])
+            c.setdefault("positives", "frame")   # backbones saved before the field existed
             cfg = BackboneConfig.for_size(c.pop("size", "small"), **c)
             model = Backbone(cfg)
         except (KeyError, TypeError, ValueError, ZeroDivisionError, RuntimeError) as e:

@@ -3,7 +3,10 @@
 - `simclr`: contrastive on single camera frames of the dataset (random resized crop, flip, colour
   jitter, grayscale; NT-Xent). Its augmentations make the features invariant to exactly the
   colour and position of the task objects (measured: a ridge probe of the reach target from
-  its tokens does no better than the mean position).
+  its tokens does no better than the mean position). `positives="episode"` pairs two frames of
+  one episode and camera (colour-jittered only) instead of two augmentations of one frame, as
+  time-contrastive video pre-training does: what changes within an episode (the arm's pose,
+  hence the task phase) is what the features learn to ignore, while the scene stays.
 - `grounding`: the way VLMs learn where things are: separately rendered, annotated frames
   (`rsclviz.sim.annotated`: fresh scenes in the dataset's cameras, tasks and scene families, the
   arm in expert-rollout poses; layouts and variants no dataset uses) and a linear head on the flattened image tokens that
@@ -53,7 +56,7 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       frame_stride: int = 1, progress: bool = True, threads: int = 1,
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
                       scenes: int | None = None, workers: int = 2, coords: bool = False,
-                      jitter: float = 0.0) -> dict[str, Any]:
+                      jitter: float = 0.0, positives: str | None = None) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -63,7 +66,8 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     dataset's resolution; the dataset's own frames are not used.
     `threads`: torch threads (1: steadier than 2 on a shared 2-core machine); `coords`: the
     CoordConv input (see `BackboneConfig.coords`); `jitter`: grounding's colour-only augmentation
-    strength (`photometric_jitter`)."""
+    strength (`photometric_jitter`); `positives`: SimCLR's pairs, "frame" or "episode" (default:
+    the config's, see `BackboneConfig.positives`)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
@@ -74,6 +78,8 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
         kw["batch_size"] = batch_size
     if scenes is not None:
         kw["scenes"] = scenes
+    if positives is not None:
+        kw["positives"] = positives
     cfg = BackboneConfig.for_size(size, **kw)      # validated before any work
     check_int("threads", threads, 1, MAX_THREADS)
     check_int("workers", workers, 1, MAX_WORKERS)
@@ -134,6 +140,17 @@ def simclr_augment(images: torch.Tensor, out_size: int, g: torch.Generator) -> t
     return x.clamp(0, 1).mul(2).sub(1)
 
 
+EPISODE_JITTER = 1.0   # colour-only jitter strength of episode positives (see episode_view)
+
+
+def episode_view(images: torch.Tensor, out_size: int, g: torch.Generator) -> torch.Tensor:
+    """uint8 [B, H, W, 3] -> float32 [B, 3, out, out] in [-1, 1]: the view of an episode positive,
+    colour-only jitter (`photometric_jitter`, pixels stay in place). The pair's other frame is
+    the augmentation; crops and flips on top (SimCLR's) gave task progress 7.2 / 9.4% on the
+    quick dataset's backbone row against 7.1 / 6.0% without them (seeds 0 / 1)."""
+    return photometric_jitter(preprocess(images, out_size)[:, None], EPISODE_JITTER, g)[:, 0]
+
+
 def nt_xent(z1: torch.Tensor, z2: torch.Tensor, temperature: float) -> torch.Tensor:
     """SimCLR loss for paired views z1, z2 [B, p]."""
     z = F.normalize(torch.cat([z1, z2]), dim=1)
@@ -165,6 +182,25 @@ def _load_frames(ds, cameras: list[str], stride: int) -> torch.Tensor:
     if out is None or at != len(out):
         raise RsclvizError(f"{ds.root}: episode lengths disagree with the decoded frames")
     return torch.from_numpy(out)
+
+
+def _frame_groups(ds, cameras: list[str], stride: int) -> torch.Tensor:
+    """(start, count) [G, 2] of each (episode, camera) run of `_load_frames`' rows, in its order."""
+    runs, at = [], 0
+    for i in ds.episode_indices:
+        n = len(range(0, ds.episode_length(i), stride))
+        for _ in cameras:
+            runs.append((at, n))
+            at += n
+    return torch.tensor(runs, dtype=torch.int64).reshape(-1, 2)
+
+
+def episode_partners(idx: torch.Tensor, runs: torch.Tensor, run_of: torch.Tensor,
+                     g: torch.Generator) -> torch.Tensor:
+    """Rows idx [B] -> for each, a uniformly drawn row of its own (episode, camera) run (itself
+    possible). runs [G, 2] = (start, count) from `_frame_groups`; run_of [M] = each row's run."""
+    start, count = runs[run_of[idx]].unbind(1)
+    return start + (torch.rand(len(idx), generator=g) * count).long().clamp(max=count - 1)
 
 
 def _fit_stride(ds, cameras: list[str], stride: int, max_bytes: int) -> int:
@@ -227,19 +263,24 @@ def _pretrain_simclr(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int,
     head = nn.Sequential(nn.Linear(cfg.d, cfg.d), nn.GELU(), nn.Linear(cfg.d, cfg.proj_dim))
     params = list(model.encoder.parameters()) + list(head.parameters())
     frames = _load_frames(ds, cfg.cameras, frame_stride)
+    runs = _frame_groups(ds, cfg.cameras, frame_stride)
+    run_of = torch.repeat_interleave(torch.arange(len(runs)), runs[:, 1])     # [M] row -> its run
     g = torch.Generator().manual_seed(seed)
 
     def loss_fn() -> torch.Tensor:
         idx = torch.randint(0, frames.shape[0], (cfg.batch_size,), generator=g)
-        imgs = frames[idx]
-        v1 = simclr_augment(imgs, cfg.image_size, g)
-        v2 = simclr_augment(imgs, cfg.image_size, g)
+        if cfg.positives == "episode":
+            other = episode_partners(idx, runs, run_of, g)
+            v1, v2 = (episode_view(frames[i], cfg.image_size, g) for i in (idx, other))
+        else:
+            v1 = simclr_augment(frames[idx], cfg.image_size, g)
+            v2 = simclr_augment(frames[idx], cfg.image_size, g)
         p = head(model.encoder(torch.cat([v1, v2])).mean(dim=1))
         return nt_xent(p[: cfg.batch_size], p[cfg.batch_size:], cfg.temperature)
 
     log, elapsed = _optimize(params, cfg, loss_fn, "pretrain-backbone (SimCLR)", progress)
-    return _finish(model, out, log, elapsed, ds,
-                   {"frames": int(frames.shape[0]), "frame_stride": frame_stride})
+    return _finish(model, out, log, elapsed, ds, {"frames": int(frames.shape[0]), "frame_stride": frame_stride,
+                                                  "positives": cfg.positives})
 
 
 def _finish(model: Backbone, out, log: list[dict[str, Any]], elapsed: float, ds, extra: dict[str, Any]) -> dict[str, Any]:
