@@ -27,7 +27,7 @@ import numpy as np
 from rsclviz.bundle import Bundle
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
-from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, write_eval
+from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, wilson, write_eval
 from rsclviz.extract import checkpoint_bundle, reference_bundle
 from rsclviz.io import check_output_dir, file_sha256, write_json
 from rsclviz.model.backbone import BackboneConfig
@@ -324,8 +324,19 @@ def _evaluation_stages(job: _Job, runs: dict, gen_args) -> dict[str, dict]:
         job.stages.run(f"eval-{kind}-seed{seed}", ev_inputs, [target / "eval.json"], stage_eval)
         res = json.loads((target / "eval.json").read_text())
         evals.setdefault(kind, {})[seed] = {"success_rate": res["success_rate"], "ci95": res["ci95"],
-                                            "episodes": res["episodes"]}
+                                            "episodes": res["episodes"], "successes": res["successes"]}
     return evals
+
+
+def pooled_success(per_seed: list[dict]) -> dict:
+    """One report entry from each seed's {successes, episodes, success_rate}: successes pooled
+    over the seeds with the Wilson 95% interval of the pooled count, and each seed's rate.
+    (Every seed meets the same initial states, so the pool is seeds x episodes trials of one
+    protocol; a mean rate shown with one seed's interval would mix two quantities.)"""
+    k = sum(int(e["successes"]) for e in per_seed)
+    n = sum(int(e["episodes"]) for e in per_seed)
+    return {"value": k / n if n else float("nan"), "ci95": list(wilson(k, n)), "episodes": n,
+            "successes": k, "seeds": [e["success_rate"] for e in per_seed]}
 
 
 def _report(job: _Job, ds, runs: dict, bundles: dict[int, list[Bundle]], phases: dict[int, list],
@@ -339,10 +350,7 @@ def _report(job: _Job, ds, runs: dict, bundles: dict[int, list[Bundle]], phases:
     for row in report["representations"]:
         for kind, title in titles.items():
             if row["name"] == title and kind in evals:
-                rates = [evals[kind][s]["success_rate"] for s in cfg.seeds]
-                first = evals[kind][cfg.seeds[0]]
-                row["success"] = {"value": float(np.mean(rates)), "ci95": first["ci95"],
-                                  "episodes": first["episodes"], "seeds": rates}
+                row["success"] = pooled_success([evals[kind][s] for s in cfg.seeds])
     report["pipeline"] = {"config": asdict(cfg), "dataset": {"path": os.fspath(job.out / "data"),
                           "episodes": ds.num_episodes, "frames": ds.num_frames, "stride": cfg.extract_stride},
                           "runs": {f"{k}-seed{s}": os.fspath(p) for (k, s), p in runs.items()}}

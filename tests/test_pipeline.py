@@ -159,3 +159,18 @@ def test_train_settings_and_backbone_objective_are_checked_before_any_work(tmp_p
                         "--train-config", str(toml)], capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "rscl_reduction" in r.stderr
     assert not (tmp_path / "p").exists()
+
+
+def test_success_over_seeds_is_the_pooled_count_with_its_own_interval():
+    from rsclviz.evaluate import wilson
+    from rsclviz.pipeline import pooled_success
+
+    got = pooled_success([{"successes": 5, "episodes": 60, "success_rate": 5 / 60},
+                          {"successes": 0, "episodes": 60, "success_rate": 0.0},
+                          {"successes": 2, "episodes": 60, "success_rate": 2 / 60}])
+    assert (got["successes"], got["episodes"]) == (7, 180) and got["value"] == pytest.approx(7 / 180)
+    assert got["ci95"] == pytest.approx(list(wilson(7, 180)))
+    assert got["ci95"][0] < got["value"] < got["ci95"][1]        # the interval is the value's own
+    assert got["seeds"] == [5 / 60, 0.0, 2 / 60]
+    one = pooled_success([{"successes": 1, "episodes": 2, "success_rate": 0.5}])
+    assert one["value"] == 0.5 and one["ci95"] == pytest.approx(list(wilson(1, 2)))
