@@ -77,9 +77,12 @@ class TrainConfig:
     lambda_init: float = 1.0
     lambda_schedule: str = "cosine"   # cosine (lambda_init -> 0) | constant
     # -- optimisation ------------------------------------------------------------------------
-    steps: int = 200                  # the default: < 4 min for "small" on quick, shared 2 cores
+    # lr 1e-3 / 400 steps (measured, issue 11; quick, 3 seeds): final L_FM 0.164 +- 0.008 against
+    # 0.279 with GR00T's fine-tuning rate 1e-4 / 200 steps, which under-fits this from-scratch
+    # model (~0.35-0.75 s per step of "small" on 2 cores, quiet to loaded)
+    steps: int = 400
     batch_size: int = 64              # global batch (split over ranks in distributed runs)
-    lr: float = 1e-4
+    lr: float = 1e-3
     adam_beta1: float = 0.95
     adam_beta2: float = 0.999
     weight_decay: float = 1e-5
@@ -102,7 +105,7 @@ class TrainConfig:
         if size == "tiny":
             base.update(adapter_layers=2, adapter_heads=2, projector_hidden=64, projection_dim=16,
                         d_model=32, dit_layers=2, dit_heads=2, mlp_ratio=2, n_future_tokens=2,
-                        state_hidden=32, batch_size=16, steps=20, ckpt_every=10)
+                        state_hidden=32, batch_size=16, steps=20, ckpt_every=10, lr=1e-4)
         base.update(overrides)
         return cls(**base).validate()
 
