@@ -30,7 +30,7 @@ from rsclviz.errors import RsclvizError
 from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, wilson, write_eval
 from rsclviz.extract import checkpoint_bundle, reference_bundle
 from rsclviz.io import check_output_dir, file_sha256, write_json
-from rsclviz.model.backbone import BackboneConfig
+from rsclviz.model.backbone import POSITIVES, BackboneConfig
 from rsclviz.model.config import SIZES, TrainConfig
 from rsclviz.report import Protocol, build_report, bundle_phases, write_report
 from rsclviz.sim.generate import generate
@@ -62,6 +62,7 @@ class PipelineConfig:
     steps: int | None = None         # training steps (default: the trainer's for `size`)
     pretrain_steps: int | None = None
     backbone_objective: str = "simclr"   # "simclr" or "grounding" (rsclviz.train.pretrain)
+    backbone_positives: str = "frame"    # simclr's pairs: "frame" or "episode" (BackboneConfig.positives)
     train_settings: tuple[tuple[str, Any], ...] = ()  # TrainConfig fields for every model (seed, rscl: the pipeline's)
     stride: int | None = None        # extraction stride (default: 4 for quick, 16 for paper)
     episodes: int | None = None      # generator override (default: the preset's)
@@ -78,6 +79,7 @@ class PipelineConfig:
             raise RsclvizError(f"preset must be one of {PRESETS}, got {self.preset!r}")
         if self.backbone_objective not in ("simclr", "grounding"):
             raise RsclvizError(f"backbone_objective must be simclr or grounding, got {self.backbone_objective!r}")
+        check_choice("backbone_positives", self.backbone_positives, POSITIVES)
         if self.train_settings:
             fixed = {"seed", "rscl", "rscl_reduction"} & {k for k, _ in self.train_settings}
             if fixed:
@@ -110,11 +112,15 @@ class PipelineConfig:
         """Every value of every stage, before the first stage runs (generator arguments, backbone
         and training configs): a bad value never costs the stages before the one it reaches."""
         self.generate_args()
-        BackboneConfig.for_size(self.size, objective=self.backbone_objective,
-                                **({"steps": self.pretrain_steps} if self.pretrain_steps else {}))
+        self.backbone_config()
         for seed in self.seeds:
             TrainConfig.for_size(self.size, **{**dict(self.train_settings), "seed": seed,
                                                **({"steps": self.steps} if self.steps else {})})
+
+    def backbone_config(self) -> BackboneConfig:
+        """The backbone's pre-training settings (validated)."""
+        return BackboneConfig.for_size(self.size, objective=self.backbone_objective, positives=self.backbone_positives,
+                                       **({"steps": self.pretrain_steps} if self.pretrain_steps else {}))
 
     def generate_args(self):
         return make_args(preset=None if self.episodes else self.preset, episodes=self.episodes,
@@ -234,17 +240,14 @@ def _backbone_stage(job: _Job, data: Path, gen_inputs: dict) -> tuple[Path, dict
     path and the stage's inputs (the training stages depend on them)."""
     cfg, backbone = job.cfg, job.out / "backbone"
     # the effective settings, so a changed default re-runs the stage instead of reusing it
-    bb_inputs = {"data": gen_inputs, "size": cfg.size,
-                 "config": asdict(BackboneConfig.for_size(
-                     cfg.size, objective=cfg.backbone_objective,
-                     **({"steps": cfg.pretrain_steps} if cfg.pretrain_steps else {})))}
+    bb_inputs = {"data": gen_inputs, "size": cfg.size, "config": asdict(cfg.backbone_config())}
 
     def stage_backbone():
         if backbone.exists():
             shutil.rmtree(backbone)
         return pretrain_backbone(data, backbone, size=cfg.size, steps=cfg.pretrain_steps,
                                  progress=job.progress, objective=cfg.backbone_objective,
-                                 workers=job.workers)
+                                 workers=job.workers, positives=cfg.backbone_positives)
 
     job.stages.run("backbone", bb_inputs, [backbone], stage_backbone)
     return backbone, bb_inputs

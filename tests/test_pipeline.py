@@ -153,6 +153,9 @@ def test_train_settings_and_backbone_objective_are_checked_before_any_work(tmp_p
             PipelineConfig(rscl_reductions=bad)
     with pytest.raises(RsclvizError, match="backbone_objective must be simclr or grounding"):
         PipelineConfig(backbone_objective="mae")
+    with pytest.raises(RsclvizError, match="backbone_positives must be one of frame, episode, got 'time'"):
+        PipelineConfig(backbone_positives="time")
+    assert PipelineConfig(backbone_positives="episode").backbone_config().positives == "episode"
     toml = tmp_path / "t.toml"
     toml.write_text('rscl_reduction = "max"\n')
     r = subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(tmp_path / "p"),

@@ -20,6 +20,7 @@ def pipeline(
     steps: Annotated[Optional[int], typer.Option(help="training steps (default: the trainer's)")] = None,
     pretrain_steps: Annotated[Optional[int], typer.Option(help="backbone pre-training steps")] = None,
     backbone_objective: Annotated[str, typer.Option(help="backbone pre-training: simclr or grounding")] = "simclr",
+    backbone_positives: Annotated[str, typer.Option(help="simclr's positive pairs: frame or episode")] = "frame",
     train_config: Annotated[Optional[Path], typer.Option(help="flat TOML of TrainConfig fields for every model")] = None,
     stride: Annotated[Optional[int], typer.Option(help="extraction stride (default 4 quick, 16 paper)")] = None,
     episodes: Annotated[Optional[int], typer.Option(help="override the preset's episode count")] = None,
@@ -47,7 +48,8 @@ def pipeline(
 
         settings = tuple(sorted(read_toml(train_config).items()))
     cfg = PipelineConfig(train_settings=settings, preset=preset, seeds=seed_list, size=size, steps=steps,
-                         pretrain_steps=pretrain_steps, backbone_objective=backbone_objective, stride=stride, episodes=episodes,
+                         pretrain_steps=pretrain_steps, backbone_objective=backbone_objective,
+                         backbone_positives=backbone_positives, stride=stride, episodes=episodes,
                          tasks=tasks, image_size=image_size, projections=methods,
                          eval_episodes=evaluate,
                          rscl_reductions=tuple(r.strip() for r in rscl_reductions.split(",") if r.strip()))
