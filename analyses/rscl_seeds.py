@@ -80,7 +80,7 @@ def loss_gaps(metrics: list[dict], window: int = WINDOW) -> dict:
 
 def success_cells(evals: dict[int, dict], tasks: list[str]) -> list[str]:
     """Per task: pooled 'k/n = p% [lo, hi] (per seed k1, k2, ...)' from {seed: {task: eval.json}}."""
-    from rsclviz.evaluate import wilson
+    from rsclviz.pipeline import pooled_success
 
     cells = []
     for t in tasks:
@@ -88,9 +88,9 @@ def success_cells(evals: dict[int, dict], tasks: list[str]) -> list[str]:
         if not per:
             cells.append("n/a")
             continue
-        k, n = sum(e["successes"] for e in per), sum(e["episodes"] for e in per)
-        lo, hi = wilson(k, n)
-        cells.append(f"{k}/{n} = {100 * k / n:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] "
+        pool = pooled_success(per)
+        k, n, (lo, hi) = pool["successes"], pool["episodes"], pool["ci95"]
+        cells.append(f"{k}/{n} = {100 * pool['value']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] "
                      f"(seeds: {', '.join(str(e['successes']) for e in per)})")
     return cells
 

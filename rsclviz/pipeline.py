@@ -332,14 +332,14 @@ def _evaluation_stages(job: _Job, runs: dict, gen_args) -> dict[str, dict]:
 
 
 def pooled_success(per_seed: list[dict]) -> dict:
-    """One report entry from each seed's {successes, episodes, success_rate}: successes pooled
+    """One report entry from each seed's {successes, episodes}: successes pooled
     over the seeds with the Wilson 95% interval of the pooled count, and each seed's rate.
     (Every seed meets the same initial states, so the pool is seeds x episodes trials of one
     protocol; a mean rate shown with one seed's interval would mix two quantities.)"""
     k = sum(int(e["successes"]) for e in per_seed)
     n = sum(int(e["episodes"]) for e in per_seed)
     return {"value": k / n if n else float("nan"), "ci95": list(wilson(k, n)), "episodes": n,
-            "successes": k, "seeds": [e["success_rate"] for e in per_seed]}
+            "successes": k, "seeds": [int(e["successes"]) / int(e["episodes"]) for e in per_seed]}
 
 
 def _report(job: _Job, ds, runs: dict, bundles: dict[int, list[Bundle]], phases: dict[int, list],
