@@ -273,8 +273,9 @@ def _pretrain_simclr(ds, cfg: BackboneConfig, out, seed: int, frame_stride: int,
             other = episode_partners(idx, runs, run_of, g)
             v1, v2 = (episode_view(frames[i], cfg.image_size, g) for i in (idx, other))
         else:
-            v1 = simclr_augment(frames[idx], cfg.image_size, g)
-            v2 = simclr_augment(frames[idx], cfg.image_size, g)
+            imgs = frames[idx]
+            v1 = simclr_augment(imgs, cfg.image_size, g)
+            v2 = simclr_augment(imgs, cfg.image_size, g)
         p = head(model.encoder(torch.cat([v1, v2])).mean(dim=1))
         return nt_xent(p[: cfg.batch_size], p[cfg.batch_size:], cfg.temperature)
 
