@@ -47,6 +47,10 @@ def test_annotated_frames_are_deterministic_and_outside_every_dataset_seed():
     b = annotated_frames(3, image_size=16, per_scene=3, per_view=1, bank_rollouts=1, workers=2)  # 3 jobs
     assert np.array_equal(a.images, b.images) and np.array_equal(a.labels, b.labels)
     assert a.images.shape[1:] == (3, 16, 16, 3) and a.labels.shape[1] == LABEL_DIM == a.mask.shape[1]
+    assert a.pixels.shape == (9, 3, 4, 3) and np.array_equal(a.pixels, b.pixels)
+    # the shoulder cameras are fixed: a scene's static reach target projects to one place in them
+    reach = a.pixels[a.episode == 0]
+    assert np.allclose(reach[:, :2, 0], reach[0, :2, 0], atol=1e-6) and (reach[:, :2, 0, 2] > 0).all()
     assert sorted(set(a.episode)) == [0, 1, 2] and set(a.family) <= {0, 1, 2, 3}
     # one task per scene, round-robin: reach, pick_place, open_door
     assert [tuple(a.mask[a.episode == k][0].nonzero()[0]) for k in range(3)] == [(0, 1, 2), (3, 4, 5, 6, 7), (8, 9, 10)]
@@ -162,3 +166,29 @@ def test_photometric_jitter_changes_colours_not_positions():
     with pytest.raises(RsclvizError, match="jitter must be <= 2"):
         from rsclviz.model.backbone import BackboneConfig
         BackboneConfig.for_size("tiny", jitter=3.0)
+
+
+def test_cell_targets_put_the_objects_mean_cell_centre_where_it_is():
+    from rsclviz.train.pretrain import cell_targets, detection_loss
+
+    g = 4
+    centre = (torch.arange(g, dtype=torch.float64) + 0.5) / g
+    cu, cv = centre.repeat(g), centre.repeat_interleave(g)      # token order: row v, column u
+    uv = torch.tensor([[0.2, 0.7, 1.0], [0.5, 0.5, 2.0], [0.13, 0.87, 0.5], [0.85, 0.2, 1.0]], dtype=torch.float64)
+    t, vis = cell_targets(uv, g)
+    assert vis.all() and torch.allclose(t.sum(-1), torch.ones(4, dtype=torch.float64))
+    assert torch.allclose(torch.stack([t @ cu, t @ cv], -1), uv[:, :2])    # exact inside the centres
+    # a point in a border half-cell is clamped to the border cells' centres
+    t2, _ = cell_targets(torch.tensor([[0.05, 0.5, 1.0]], dtype=torch.float64), g)
+    assert torch.isclose(t2 @ cu, torch.tensor([0.125], dtype=torch.float64)).all()
+    # behind the camera or outside the image: not visible
+    _, vis = cell_targets(torch.tensor([[0.5, 0.5, -1.0], [1.2, 0.5, 1.0], [0.5, -0.1, 1.0]]), g)
+    assert not vis.any()
+    # the loss is smallest (the targets' entropy) at log-target scores, and skips invisible objects
+    tgt = t.float()[None, None]                                   # [1, 1, O=4, G]
+    best = detection_loss(tgt.clamp(min=1e-12).log().transpose(-1, -2), tgt, torch.ones(1, 1, 4, dtype=torch.bool))
+    entropy = -(tgt * tgt.clamp(min=1e-12).log()).sum(-1).mean()
+    assert torch.isclose(best, entropy, atol=1e-5)
+    other = detection_loss(torch.zeros(1, 1, g * g, 4), tgt, torch.ones(1, 1, 4, dtype=torch.bool))
+    assert other > best + 0.1
+    assert detection_loss(torch.zeros(1, 1, g * g, 4), tgt, torch.zeros(1, 1, 4, dtype=torch.bool)) == 0

@@ -265,3 +265,32 @@ def test_lookups_give_one_line_errors():
     with pytest.raises(RsclvizError, match="unknown scene family"):
         family_id("moon_base")
     assert family_id("oven_front") == 3 and family_id("2") == 2
+
+
+def test_projection_lands_on_the_rendered_object():
+    """SceneView.project agrees with the renderer: the pixels that change when the reach target is
+    moved out of the scene (its own pixels, whatever the palette) centre on its projection, in each
+    shoulder view, within a pixel; a point behind a camera has depth <= 0."""
+    env = TaskEnv("reach", family=1, variant=3, seed=11, image_size=96)
+    view = env.view
+    view.set_qpos(env.data.qpos)
+    with_target = view.render()
+    uvd = view.project(np.array([env.layout["target"]]))
+    view.relayout({**env.layout, "target": [5.0, 5.0, -5.0]})
+    view.set_qpos(env.data.qpos)   # body positions follow the model on the next kinematics
+    without = view.render()
+    checked = 0
+    for k, cam in enumerate(view.cameras):
+        diff = np.abs(with_target[cam].astype(int) - without[cam].astype(int)).sum(-1) > 30
+        if cam == "wrist" or not diff.any():
+            continue
+        ys, xs = np.nonzero(diff)
+        assert abs((xs.mean() + 0.5) / 96 - uvd[k, 0, 0]) < 1.0 / 96
+        assert abs((ys.mean() + 0.5) / 96 - uvd[k, 0, 1]) < 1.0 / 96
+        assert uvd[k, 0, 2] > 0.3
+        checked += 1
+    assert checked == 2
+    cam = view.model.camera(view.cameras[0]).id
+    behind = view.data.cam_xpos[cam] + view.data.cam_xmat[cam].reshape(3, 3)[:, 2]  # +z: behind
+    assert view.project(behind[None])[0, 0, 2] < 0
+    env.close()

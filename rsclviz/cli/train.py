@@ -29,6 +29,8 @@ def pretrain_backbone_cmd(
     positives: Annotated[Optional[str], typer.Option(
         help="simclr's positive pairs: frame (two augmentations of one frame) or episode (two frames "
              "of one episode and camera; default: the size's preset)")] = None,
+    detect: Annotated[float, typer.Option(help="grounding: weight of the per-view detection term "
+                                               "(each image token scores where each object is; 0: off)")] = 0.0,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -39,7 +41,7 @@ def pretrain_backbone_cmd(
         raise RsclvizError(f"{out}: a backbone already exists there")
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
-                                coords=coords, jitter=jitter, positives=positives)
+                                coords=coords, jitter=jitter, positives=positives, detect=detect)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

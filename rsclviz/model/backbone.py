@@ -63,6 +63,8 @@ class BackboneConfig:
                                 # features lose what changes within an episode, the arm's pose)
     scenes: int = 1500          # grounding: annotated scenes rendered (4 frames each)
     jitter: float = 0.0         # grounding: photometric jitter strength (0: off; positions kept)
+    detect: float = 0.0         # grounding: weight of the per-view detection term (0: off): each
+                                # image token scores how near its cell each object appears
     proj_dim: int = 64          # simclr
     temperature: float = 0.2
     steps: int = 200
@@ -105,6 +107,7 @@ class BackboneConfig:
         check_bool("coords", self.coords, w)
         check_int("scenes", self.scenes, 1, 1_000_000, w)
         check_number("jitter", self.jitter, 0, 2, where=w)
+        check_number("detect", self.detect, 0, 100, where=w)
         check_number("lr", self.lr, 0, open_lo=True, where=w)
         check_number("temperature", self.temperature, 0, open_lo=True, where=w)
         return self

@@ -11,6 +11,8 @@ the object is.
     frames.images    # uint8 [M, V, H, W, 3]
     frames.labels    # float32 [M, LABEL_DIM] object positions (m, world); 0 where masked
     frames.mask      # float32 [M, LABEL_DIM] 1 where the frame's task has that object
+    frames.pixels    # float32 [M, V, len(LABELS), 3] where each object is in each view: (u, v, depth)
+                     # (SceneView.project; the place target at the table surface)
 
 Label layout (`LABELS`): reach target xyz | pick-place cube xyz (its current pose, it moves) |
 pick-place target xy | door handle xyz (it swings with the door).
@@ -29,6 +31,7 @@ import numpy as np
 
 from rsclviz.errors import RsclvizError
 from rsclviz.sim import arm
+from rsclviz.sim.arm import TABLE_Z
 from rsclviz.sim.env import layout_rng
 from rsclviz.sim.generate import _init_worker, _worker_env
 from rsclviz.sim.model import CAMERAS
@@ -80,6 +83,15 @@ def object_labels(task: str, layout: dict[str, Any], env_state: np.ndarray) -> t
     return y, m
 
 
+def object_points(labels: np.ndarray) -> np.ndarray:
+    """Labels [T, LABEL_DIM] -> one world point per object of `LABELS` [T, len(LABELS), 3] (a 2-d
+    label, the place target, lies on the table surface)."""
+    pts = np.full((len(labels), len(LABELS), 3), TABLE_Z, np.float64)
+    for k, sl in enumerate(label_slices().values()):
+        pts[:, k, :sl.stop - sl.start] = labels[:, sl]
+    return pts
+
+
 @dataclass
 class AnnotatedFrames:
     images: np.ndarray      # uint8 [M, V, H, W, 3], views in `cameras` order
@@ -89,6 +101,7 @@ class AnnotatedFrames:
     family: np.ndarray      # int64 [M]
     task: np.ndarray        # str [M]: the scene's task (its instruction is the text a backbone reads)
     cameras: tuple[str, ...]
+    pixels: np.ndarray      # float32 [M, V, len(LABELS), 3]: (u, v, depth) of each object in each view
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -150,7 +163,8 @@ def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, 
             joints[perturb, :arm.N_ARM] += rng.uniform(-1, 1, (int(perturb.sum()), arm.N_ARM)) * arm_noise
             ims = view.render_trajectory(joints, env_state)
             labels, mask = object_labels(sc.task, layout, env_state.astype(np.float32))
-            out.append((np.stack([ims[c] for c in cameras], 1), labels, mask))
+            pix = view.project_trajectory(joints, env_state, object_points(labels))
+            out.append((np.stack([ims[c] for c in cameras], 1), labels, mask, pix.astype(np.float32)))
     finally:
         if view is not None:
             view.close()
@@ -204,4 +218,5 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
         episode=np.repeat(np.arange(n_scenes), per_scene),
         family=np.repeat([sc.family for sc in scenes], per_scene),
         task=np.repeat([sc.task for sc in scenes], per_scene),
-        cameras=tuple(cameras))
+        cameras=tuple(cameras),
+        pixels=np.concatenate([p[3] for p in parts]))

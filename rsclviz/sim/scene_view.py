@@ -55,6 +55,27 @@ class SceneView:
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
 
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Where world points [P, 3] appear in each camera of the current pose: float64 [V, P, 3]
+        = (u, v, depth), u to the right and v downwards in [0, 1] over the image (pixel centre of
+        column c: (c + 0.5) / W), depth (m) along the optical axis; depth <= 0 is behind the
+        camera. MuJoCo's pinhole model: the camera looks along its -z axis, y up, `fovy` the
+        vertical field of view; occlusion is not checked."""
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        out = np.empty((len(self.cameras), len(pts), 3))
+        aspect = self.renderer.width / self.renderer.height
+        for k, cam in enumerate(self.cameras):
+            c = self.model.camera(cam).id
+            rot = self.data.cam_xmat[c].reshape(3, 3)          # columns: camera axes in world
+            pc = (pts - self.data.cam_xpos[c]) @ rot            # [P, 3] camera frame
+            depth = -pc[:, 2]
+            t = np.tan(np.deg2rad(self.model.cam_fovy[c]) / 2)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out[k, :, 0] = 0.5 + 0.5 * pc[:, 0] / (depth * t * aspect)
+                out[k, :, 1] = 0.5 - 0.5 * pc[:, 1] / (depth * t)
+            out[k, :, 2] = depth
+        return out
+
     def render(self) -> dict[str, np.ndarray]:
         """One uint8 image [H, W, 3] per camera of the current pose."""
         return {cam: self.renderer.render(self.data, cam) for cam in self.cameras}
@@ -68,6 +89,15 @@ class SceneView:
             self.set_state(joints[t], env_state[t])
             for cam in self.cameras:
                 out[cam][t] = self.renderer.render(self.data, cam)
+        return out
+
+    def project_trajectory(self, joints: np.ndarray, env_state: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """`project` of world points [T, P, 3] in the pose of each frame (joints [T, 9], env_state
+        [T, 8]; the wrist camera moves with the arm) -> float64 [T, V, P, 3]."""
+        out = np.empty((len(joints), len(self.cameras), points.shape[1], 3))
+        for t in range(len(joints)):
+            self.set_state(joints[t], env_state[t])
+            out[t] = self.project(points[t])
         return out
 
     def close(self) -> None:

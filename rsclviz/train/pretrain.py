@@ -56,7 +56,7 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       frame_stride: int = 1, progress: bool = True, threads: int = 1,
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
                       scenes: int | None = None, workers: int = 2, coords: bool = False,
-                      jitter: float = 0.0, positives: str | None = None) -> dict[str, Any]:
+                      jitter: float = 0.0, positives: str | None = None, detect: float = 0.0) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -67,11 +67,13 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     `threads`: torch threads (1: steadier than 2 on a shared 2-core machine); `coords`: the
     CoordConv input (see `BackboneConfig.coords`); `jitter`: grounding's colour-only augmentation
     strength (`photometric_jitter`); `positives`: SimCLR's pairs, "frame" or "episode" (default:
-    the config's, see `BackboneConfig.positives`)."""
+    the config's, see `BackboneConfig.positives`); `detect`: grounding's per-view detection
+    weight (`BackboneConfig.detect`)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
-    kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords, "jitter": jitter}
+    kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords, "jitter": jitter,
+                          "detect": detect}
     if steps is not None:
         kw["steps"] = steps
     if batch_size is not None:
@@ -308,6 +310,38 @@ def grounding_head(cfg: BackboneConfig, n_views: int) -> nn.Linear:
     return nn.Linear(n_views * cfg.tokens_per_view() * cfg.d, LABEL_DIM)
 
 
+def cell_targets(pixels: torch.Tensor, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where objects appear, as distributions over a view's grid cells.
+
+    pixels [..., 3] (u, v, depth; `SceneView.project`) -> (target [..., grid^2], visible [...]):
+    bilinear weights on the (up to) four cells whose centres surround (u, v), in the tokens' order
+    (row v, then column u), so the target's mean cell centre is (u, v) itself (clamped at the
+    border half-cells); visible: in front of the camera and inside the image."""
+    u, v, depth = pixels.unbind(-1)
+    visible = (depth > 0) & (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
+
+    def axis(c: torch.Tensor) -> torch.Tensor:          # [...] -> [..., grid] weights
+        x = (c.clamp(0, 1) * grid - 0.5).clamp(0, grid - 1)
+        i0 = x.floor().clamp(max=grid - 2) if grid > 1 else torch.zeros_like(x)
+        frac = (x - i0).unsqueeze(-1)
+        cells = torch.arange(grid, dtype=c.dtype)
+        w = (1 - frac) * (cells == i0.unsqueeze(-1)) + frac * (cells == i0.unsqueeze(-1) + 1)
+        return w if grid > 1 else torch.ones_like(w)
+
+    target = (axis(v).unsqueeze(-1) * axis(u).unsqueeze(-2)).flatten(-2)
+    return target, visible
+
+
+def detection_loss(logits: torch.Tensor, target: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of per-cell object scores against `cell_targets`, over the visible (frame,
+    view, object) triples. logits [B, V, G, O] (G cells, O objects), target [B, V, O, G], visible
+    [B, V, O] bool; 0 when nothing is visible."""
+    logp = logits.transpose(-1, -2).log_softmax(-1)              # [B, V, O, G]
+    ce = -(target * logp).sum(-1)
+    n = visible.sum()
+    return (ce * visible).sum() / n.clamp(min=1)
+
+
 def photometric_jitter(x: torch.Tensor, strength: float, g: torch.Generator) -> torch.Tensor:
     """Colour-only augmentation of views [B, V, 3, S, S] in [-1, 1] (every pixel stays where it
     is, so object positions keep their labels): per view a brightness offset and contrast
@@ -377,19 +411,45 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
 
     gj = torch.Generator().manual_seed(seed + 0x717)
 
+    # the detection term: one score per image token and object (a linear layer shared by every
+    # cell and view), trained towards where the object is in that view
+    cells, seen = cell_targets(torch.from_numpy(fr.pixels).double(), cfg.grid)
+    cells = cells.float()
+    seen &= torch.from_numpy(fr.mask[:, [sl.start for sl in label_slices().values()]] > 0)[:, None, :]
+    scorer = nn.Linear(cfg.d, cells.shape[2]) if cfg.detect > 0 else None
+
     def loss_fn() -> torch.Tensor:
         idx = g.choice(tr, cfg.batch_size)
-        p = head(image_features(model, photometric_jitter(as_input(idx), cfg.jitter, gj)))
-        return ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
+        tok = model.encoder(photometric_jitter(as_input(idx), cfg.jitter, gj).flatten(0, 1))   # [B*V, G, d]
+        p = head(tok.reshape(len(idx), -1))
+        loss = ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
+        if scorer is not None:
+            logits = scorer(tok).reshape(len(idx), v, *tok.shape[1:2], -1)               # [B, V, G, O]
+            loss = loss + cfg.detect * detection_loss(logits, cells[idx], seen[idx])
+        return loss
 
     params = list(model.encoder.parameters()) + list(head.parameters())
+    if scorer is not None:
+        params += list(scorer.parameters())
     log, elapsed = _optimize(params, cfg, loss_fn, "pretrain-backbone (grounding)", progress)
-    errors = {}
+    errors, detection = {}, {}
     if val.any():  # the head on held-out scenes: RMSE per object (cm), and predicting the mean
         vi = np.flatnonzero(val)
         model.eval()
         with torch.no_grad():
-            pv = torch.cat([head(image_features(model, as_input(vi[s:s + 256]))) for s in range(0, len(vi), 256)])
+            toks = torch.cat([model.encoder(as_input(vi[s:s + 256]).flatten(0, 1)).reshape(len(vi[s:s + 256]), v, -1, cfg.d)
+                              for s in range(0, len(vi), 256)])                          # [n, V, G, d]
+            pv = head(toks.reshape(len(vi), -1))
+            if scorer is not None:   # detection: mean cell centre under the scores vs (u, v), in pixels
+                centre = (torch.arange(cfg.grid, dtype=torch.float32) + 0.5) / cfg.grid
+                cu, cv = centre.repeat(cfg.grid), centre.repeat_interleave(cfg.grid)   # token order
+                prob = scorer(toks).transpose(-1, -2).softmax(-1)                      # [n, V, O, G]
+                guess = torch.stack([prob @ cu, prob @ cv], -1)
+                truth = torch.from_numpy(fr.pixels[vi][..., :2])
+                err = (guess - truth).norm(dim=-1) * cfg.image_size
+                ok = seen[vi]
+                detection = {name: round(float(err[..., k][ok[..., k]].mean()), 2)
+                             for k, name in enumerate(label_slices()) if ok[..., k].any()}
         model.train()
         pv = pv * LABEL_SCALE + mu
         for name, sl in label_slices().items():
@@ -401,7 +461,7 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
     summary = _finish(model, out, log, elapsed, ds,
                       {"scenes": cfg.scenes, "frames": int(n), "tasks": tasks, "families": fams,
                        "render_s": round(t_render, 1), "heldout_scenes": int(len(np.unique(fr.episode[val]))),
-                       "heldout_error": errors})
+                       "heldout_error": errors, **({"heldout_detection_px": detection} if detection else {})})
     save_head(head, mu, Path(out) / HEAD)
     return summary
 
