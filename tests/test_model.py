@@ -201,6 +201,20 @@ def test_minmax_normalisation():
         MinMax.from_stats({"mean": [0]}, "action")
 
 
+def test_mean_std_normalisation_is_the_z_score():
+    rng = np.random.default_rng(0)
+    x = torch.tensor(rng.normal([0.01, -2.0, 0.3], [0.005, 3.0, 0.0], (500, 3)), dtype=torch.float32)
+    stats = {"mean": x.mean(0).tolist(), "std": x.std(0).tolist(), "min": x.min(0).values.tolist(),
+             "max": x.max(0).values.tolist()}
+    z = MinMax.from_mean_std(stats, "action")
+    y = z(x)
+    assert torch.allclose(y[:, :2], (x[:, :2] - x[:, :2].mean(0)) / x[:, :2].std(0), atol=1e-4)
+    assert torch.equal(y[:, 2], torch.zeros(500))          # a constant dimension maps to 0
+    assert torch.allclose(z.inverse(y)[:, :2], x[:, :2], atol=1e-6)
+    with pytest.raises(RsclvizError, match="no mean/std"):
+        MinMax.from_mean_std({"min": [0], "max": [1]}, "action")
+
+
 def test_config_toml_and_errors(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text('size = "tiny"\nsoft_target = "next_action_seq"\ntau = 0.1\n')

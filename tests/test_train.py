@@ -55,6 +55,19 @@ def test_fm_loss_falls_and_tiny_model_overfits(setup):
     assert s["rscl"] is False and all(r["rscl"] is None for r in log)
 
 
+def test_mean_std_action_norm_is_stored_with_the_weights(setup, tmp_path):
+    root, data, bb = setup
+    train(data, bb, tmp_path / "z", tiny(rscl=False, steps=2, action_norm="mean_std"), progress=False)
+    pol = load_policy(tmp_path / "z")
+    a = open_dataset(data).stats["action"]
+    lo, hi = np.subtract(a["mean"], a["std"]), np.add(a["mean"], a["std"])
+    assert np.allclose(pol.vla.action_norm.lo.numpy(), lo, atol=1e-6)
+    assert np.allclose(pol.vla.action_norm.hi.numpy(), hi, atol=1e-6)
+    assert json.loads((tmp_path / "z" / "config.json").read_text())["config"]["action_norm"] == "mean_std"
+    with pytest.raises(RsclvizError, match="action_norm"):
+        tiny(action_norm="quantile")
+
+
 def test_run_outputs_checkpoints_and_resume(setup):
     root, data, bb = setup
     run = root / "run"

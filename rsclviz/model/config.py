@@ -26,6 +26,7 @@ SIZES = ("tiny", "small")
 SOFT_TARGETS = ("state", "none", "next_action", "next_action_seq")
 AUGMENTATIONS = ("view", "token", "feature", "span", "none")
 LAMBDA_SCHEDULES = ("cosine", "constant")
+ACTION_NORMS = ("min_max", "mean_std")
 
 
 def read_toml(path: str | os.PathLike) -> dict[str, Any]:
@@ -64,6 +65,7 @@ class TrainConfig:
     noise_s: float = 0.999
     num_inference_steps: int = 4
     mask_padded_actions: bool = True  # padded steps after the episode end do not count in L_FM
+    action_norm: str = "min_max"      # min_max (GR00T: [min, max] -> [-1, 1]) | mean_std (z-score)
     # -- RS-CL -------------------------------------------------------------------------------
     rscl: bool = True
     tau: float = 0.2
@@ -144,6 +146,7 @@ class TrainConfig:
         check_choice("soft_target", self.soft_target, SOFT_TARGETS, w)
         check_choice("augmentation", self.augmentation, AUGMENTATIONS, w)
         check_choice("lambda_schedule", self.lambda_schedule, LAMBDA_SCHEDULES, w)
+        check_choice("action_norm", self.action_norm, ACTION_NORMS, w)
         for name in ("rscl", "mask_padded_actions"):
             check_bool(name, getattr(self, name), w)
         for name, hi in LIMITS.items():

@@ -1,6 +1,7 @@
 """Min-max normalisation of states and actions to [-1, 1] per dimension (GR00T N1.5).
 
     norm = MinMax.from_stats(ds.stats["observation.state"])   # LeRobot meta/stats.json entry
+    norm = MinMax.from_mean_std(ds.stats["action"])           # the z-score, as the same map
     x_n = norm(x)            # 2 (x - min) / (max - min) - 1; constant dimensions map to 0
     x = norm.inverse(x_n)
 """
@@ -34,6 +35,18 @@ class MinMax(nn.Module):
         if not isinstance(stats, dict) or "min" not in stats or "max" not in stats:
             raise RsclvizError(f"dataset stats for {key!r} have no min/max (meta/stats.json)")
         return cls(torch.tensor(stats["min"]), torch.tensor(stats["max"]))
+
+    @classmethod
+    def from_mean_std(cls, stats: dict[str, Any], key: str = "feature") -> "MinMax":
+        """The z-score (x - mean) / std as this affine map: mean - std -> -1, mean + std -> +1
+        (LeRobot's MEAN_STD mode); a dimension with std 0 maps to 0."""
+        if not isinstance(stats, dict) or "mean" not in stats or "std" not in stats:
+            raise RsclvizError(f"dataset stats for {key!r} have no mean/std (meta/stats.json)")
+        mean = torch.tensor(stats["mean"], dtype=torch.float64).flatten()
+        std = torch.tensor(stats["std"], dtype=torch.float64).flatten().clamp(min=0)
+        if mean.shape != std.shape:
+            raise RsclvizError(f"dataset stats for {key!r}: mean and std differ in length")
+        return cls((mean - std).float(), (mean + std).float())
 
     @property
     def dim(self) -> int:

@@ -42,6 +42,7 @@ from rsclviz.io import atomic_dir, atomic_path, check_output_dir, removed_on_fai
 from rsclviz.model.backbone import load_backbone
 from rsclviz.model.config import TrainConfig
 from rsclviz.model.flow import sample_time
+from rsclviz.model.normalize import MinMax
 from rsclviz.model.vla import VLA
 from rsclviz.progress import make_progress
 from rsclviz.train import checkpoint as ckpt
@@ -217,12 +218,17 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
 
 
 def _model(ds, bb, cfg: TrainConfig) -> VLA:
-    """A new VLA for the backbone's width, normalising with the dataset's state / action ranges."""
+    """A new VLA for the backbone's width, normalising with the dataset's state range and its action
+    range (`action_norm` min_max) or mean and std (mean_std)."""
     st, ac = ds.stats or {}, ds.stats or {}
     if "observation.state" not in st or "action" not in ac:
         raise RsclvizError(f"{ds.root}: meta/stats.json lacks observation.state / action statistics")
-    return VLA(cfg, bb.d, st["observation.state"]["min"], st["observation.state"]["max"],
-               ac["action"]["min"], ac["action"]["max"])
+    if cfg.action_norm == "mean_std":   # the z-score, as the min-max map of mean -+ std
+        z = MinMax.from_mean_std(ac["action"], "action")
+        a_lo, a_hi = z.lo, z.hi
+    else:
+        a_lo, a_hi = ac["action"]["min"], ac["action"]["max"]
+    return VLA(cfg, bb.d, st["observation.state"]["min"], st["observation.state"]["max"], a_lo, a_hi)
 
 
 def _prepare_out(out: Path, backbone, bb, start: int) -> list[dict]:
