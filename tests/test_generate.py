@@ -59,6 +59,23 @@ def test_paper_preset_spreads_episodes_over_tasks_and_families():
     assert not {s.variant for s in other_seed} & {s.variant for s in plan_generation(_args())}
 
 
+def test_feedback_expert_is_recorded_where_it_changes_the_data(tmp_path):
+    assert "expert" not in _args().to_json()  # the default's arguments (and digests) predate it
+    args = _args(episodes=2, tasks="reach", expert="feedback")
+    assert args.to_json()["expert"] == "feedback"
+    assert {s.expert for s in plan_generation(args)} == {"feedback"}
+    out = tmp_path / "fb"
+    generate(out, args, workers=1, progress=False)
+    ep = open_dataset(out).load_episode(0, images=False)
+    assert ep.meta["expert"] == "feedback" and ep.meta["success"]
+    assert [p["name"] for p in ep.meta["phases"]] == ["approach", "hold"]
+    # a staged scripted run is not resumed as a feedback one
+    stage = staging.staging_dir(tmp_path / "x")
+    staging.open_stage(stage, _args(episodes=2, tasks="reach").to_json())
+    with pytest.raises(RsclvizError, match=r"\(expert: None there, 'feedback' now\)"):
+        staging.open_stage(stage, args.to_json())
+
+
 @pytest.mark.parametrize("kw, message", [
     (dict(preset="huge"), "unknown preset"),
     (dict(tasks="reach,swim"), "unknown task 'swim'"),
@@ -70,6 +87,8 @@ def test_paper_preset_spreads_episodes_over_tasks_and_families():
     (dict(image_size=8), "image_size must be in 16..1024"),
     (dict(seed=-1), "seed must be >= 0"),
     (dict(replay_from="x", tasks="reach"), "do not apply with `replay_from`"),
+    (dict(expert="oracle"), "expert: unknown expert 'oracle' (choose from scripted, feedback"),
+    (dict(replay_from="x", expert="feedback"), "`expert` does not apply with `replay_from`"),
 ])
 def test_bad_arguments_are_one_line_errors(kw, message):
     with pytest.raises(RsclvizError, match=message.replace("(", r"\(")) as e:

@@ -10,6 +10,8 @@ import rsclviz.sim  # noqa: F401  (selects EGL before mujoco renders)
 from rsclviz.errors import RsclvizError
 from rsclviz.sim import arm
 from rsclviz.sim.env import TaskEnv
+from rsclviz.sim.feedback import PHASES
+from rsclviz.sim.geometry import rot_from_6d
 from rsclviz.sim.model import CAMERAS, build_model
 from rsclviz.sim.rollout import (FEATURE_NAMES, EpisodeSpec, generate_episode, replay_episode,
                                  simulate)
@@ -172,6 +174,46 @@ def test_expert_succeeds_on_every_sampled_seed(task):
     lengths = [len(r.features["action"]) for r in results]
     assert len(set(lengths)) > 1, "executions should differ in timing"
     assert 55 <= min(lengths) and max(lengths) <= 130
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_feedback_expert_succeeds_within_the_evaluation_time_limit(task):
+    from rsclviz.evaluate import TIME_LIMIT
+
+    results = [simulate(task, seed, "feedback") for seed in range(100, 106)]
+    failed = [(s, r.success_info) for s, r in zip(range(100, 106), results) if not r.success]
+    assert not failed, f"{task}: feedback expert failed on {failed}"
+    lengths = [len(r.features["action"]) for r in results]
+    assert len(set(lengths)) > 1 and max(lengths) < TIME_LIMIT[task]
+    names = [p["name"] for p in results[0].phases]
+    assert names == [p.name for p in PHASES[task](results[0].layout, None)]  # every phase was reached
+
+
+def test_feedback_actions_follow_from_the_observation_alone():
+    """Noise off, two experts with different generators act identically on the same observations
+    (nothing is drawn per episode), while the scripted experts' drawn via points differ; the
+    steps are capped, and the phase ends on arrival."""
+    from rsclviz.sim.experts import make_expert
+    from rsclviz.sim.feedback import MAX_STEP_POS, FeedbackExpert
+
+    env = TaskEnv("reach", seed=3, render=False)
+    obs = env.observation()
+    start = (obs["state"][:3], rot_from_6d(obs["state"][3:9]))
+    fb = [FeedbackExpert(PHASES["reach"](env.layout, start), np.random.default_rng(k), pos_noise=0.0,
+                         rot_noise=0.0) for k in (1, 2)]
+    scripted = [make_expert("reach", env.layout, start, np.random.default_rng(k)) for k in (1, 2)]
+    a, b = (e.act(obs) for e in fb)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(scripted[0].act(obs), scripted[1].act(obs))
+    far = np.linalg.norm(np.asarray(env.layout["target"]) - obs["state"][:3])
+    assert far > 0.05 and np.linalg.norm(a[:3]) == pytest.approx(MAX_STEP_POS)  # capped far away
+    np.testing.assert_allclose(a[:3] / np.linalg.norm(a[:3]),
+                               (np.asarray(env.layout["target"]) - obs["state"][:3]) / far, atol=1e-12)
+    at = dict(obs, state=np.concatenate([env.layout["target"], obs["state"][3:]]))
+    e = fb[0]
+    assert e.phase == "approach"
+    near = e.act(at)  # at the goal's position: only the rotation remains
+    assert np.linalg.norm(near[:3]) < 1e-12
 
 
 def test_success_criteria_measure_the_physics(trajectories):

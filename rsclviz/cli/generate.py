@@ -32,17 +32,21 @@ def generate_cmd(
     replay_from: Annotated[Optional[Path], typer.Option(
         help="re-render the stored trajectories of this rsclviz dataset in new scenes "
              "(same motions; --families/--seed/--image-size pick the scenes)")] = None,
+    expert: Annotated[str, typer.Option(
+        help="scripted (a plan drawn per episode: via points, min-jerk timings) or feedback "
+             "(capped proportional steps toward phase goals: each action follows from what the "
+             "robot observes)")] = "scripted",
     overwrite: Annotated[bool, typer.Option(help="replace an existing dataset at --out")] = False,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
-    """Generate multi-view demonstrations with scripted experts in MuJoCo (resumable: rerun the
+    """Generate multi-view demonstrations with scripted or feedback experts in MuJoCo (resumable: rerun the
     same command after an interruption to finish it)."""
     from rsclviz.sim.generate import generate
     from rsclviz.sim.plan import make_args
 
     args = make_args(preset=preset, episodes=episodes, tasks=tasks, families=families,
                      image_size=image_size, seed=seed,
-                     replay_from=str(replay_from) if replay_from is not None else None)
+                     replay_from=str(replay_from) if replay_from is not None else None, expert=expert)
     result = generate(out, args, workers=workers, progress=progress, overwrite=overwrite)
     rates = ", ".join(f"{t} {ok}/{n}" for t, (ok, n) in result.success.items())
     resumed = result.episodes - result.made

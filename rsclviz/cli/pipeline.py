@@ -26,6 +26,9 @@ def pipeline(
     episodes: Annotated[Optional[int], typer.Option(help="override the preset's episode count")] = None,
     tasks: Annotated[Optional[str], typer.Option(help="override the preset's tasks")] = None,
     image_size: Annotated[int, typer.Option(help="camera resolution")] = 96,
+    expert: Annotated[str, typer.Option(
+        help="demonstrations: scripted (per-episode plans) or feedback (actions follow from the "
+             "observation)")] = "scripted",
     projections: Annotated[str, typer.Option(help="trajectory figures: tsne,umap,pca or none")] = "tsne,umap",
     workers: Annotated[int, typer.Option(help="generator and evaluation worker processes")] = 2,
     evaluate: Annotated[int, typer.Option(help="closed-loop episodes per task and model (0: skip)")] = 0,
@@ -50,7 +53,7 @@ def pipeline(
     cfg = PipelineConfig(train_settings=settings, preset=preset, seeds=seed_list, size=size, steps=steps,
                          pretrain_steps=pretrain_steps, backbone_objective=backbone_objective,
                          backbone_positives=backbone_positives, stride=stride, episodes=episodes,
-                         tasks=tasks, image_size=image_size, projections=methods,
+                         tasks=tasks, image_size=image_size, expert=expert, projections=methods,
                          eval_episodes=evaluate,
                          rscl_reductions=tuple(r.strip() for r in rscl_reductions.split(",") if r.strip()))
     report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True))

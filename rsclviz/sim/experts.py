@@ -18,7 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from rsclviz.sim.arm import TABLE_Z
-from rsclviz.sim.geometry import axis_angle_from_rot, min_jerk, slerp_rot
+from rsclviz.sim.geometry import axis_angle_from_rot, min_jerk, rot_from_6d, slerp_rot
 from rsclviz.sim.tasks import open_door, pick_place
 
 Pose = tuple[np.ndarray, np.ndarray]  # (position [3], rotation [3, 3])
@@ -61,7 +61,8 @@ def grasp_yaw(cube_yaw: float) -> float:
 
 
 class ScriptedExpert:
-    """Follow a plan; `act(pos, rot)` returns the action [7] for the measured TCP pose."""
+    """Follow a plan; `act(obs)` returns the action [7] for the measured TCP pose of the
+    observation {"state": [10], ...}."""
 
     def __init__(self, plan: list[Segment], rng: np.random.Generator, *, pos_noise: float = 0.0015,
                  rot_noise: float = 0.01):
@@ -83,7 +84,8 @@ class ScriptedExpert:
     def phase(self) -> str:
         return self.plan[min(self.seg, len(self.plan) - 1)].phase
 
-    def act(self, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        pos, rot = obs["state"][:3], rot_from_6d(obs["state"][3:9])
         seg = self.plan[min(self.seg, len(self.plan) - 1)]
         s = min_jerk((self.k + 1) / seg.steps)
         p_des, R_des = seg.path(s)

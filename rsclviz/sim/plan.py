@@ -20,7 +20,7 @@ import numpy as np
 
 from rsclviz.errors import RsclvizError
 from rsclviz.sim.model import CAMERAS
-from rsclviz.sim.rollout import EpisodeSpec
+from rsclviz.sim.rollout import EXPERTS, EpisodeSpec
 from rsclviz.sim.scenes import FAMILIES, family_id
 from rsclviz.sim.tasks import TASK_NAMES
 from rsclviz.validate import MAX_SEED, check_int
@@ -49,11 +49,16 @@ class GenerateArgs:
     cameras: tuple[str, ...] = CAMERAS
     replay_from: str | None = None
     preset: str | None = None
+    expert: str = "scripted"        # a key of rsclviz.sim.rollout.EXPERTS
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["tasks"], d["families"], d["cameras"] = list(self.tasks), list(self.families), list(self.cameras)
         d["format_version"] = FORMAT_VERSION
+        if self.expert == "scripted":
+            # absent means scripted: staging folders and pipeline stages made before the
+            # feedback expert existed keep their arguments and digests, and resume
+            del d["expert"]
         return d
 
 
@@ -71,8 +76,12 @@ def parse_list(text: str | None, what: str) -> list[str]:
 
 
 def make_args(*, preset: str | None, episodes: int | None, tasks: str | None, families: str | None,
-              image_size: int, seed: int, replay_from: str | None) -> GenerateArgs:
+              image_size: int, seed: int, replay_from: str | None, expert: str = "scripted") -> GenerateArgs:
     """Validate the CLI options (RsclvizError, one line, for anything wrong)."""
+    if expert not in EXPERTS:
+        raise RsclvizError(f"expert: unknown expert {expert!r} (choose from {', '.join(EXPERTS)})")
+    if replay_from is not None and expert != "scripted":
+        raise RsclvizError("`expert` does not apply with `replay_from` (the motions come from the source dataset)")
     if preset is not None and preset not in PRESETS:
         raise RsclvizError(f"preset: unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     if replay_from is not None and (preset is not None or tasks is not None):
@@ -100,7 +109,7 @@ def make_args(*, preset: str | None, episodes: int | None, tasks: str | None, fa
         replay_from = str(Path(replay_from))
     return GenerateArgs(episodes=episodes, tasks=tuple(task_list), families=tuple(fam_list),
                         image_size=int(image_size), seed=int(seed), replay_from=replay_from,
-                        preset=preset)
+                        preset=preset, expert=expert)
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -138,7 +147,8 @@ def plan_generation(args: GenerateArgs) -> list[EpisodeSpec]:
     tasks = [t for t, n in zip(args.tasks, task_counts(args.episodes, len(args.tasks))) for _ in range(n)]
     fams = assign_families(tasks, args.families)
     return [EpisodeSpec(index=i, task=t, family=f, variant=episode_variant(args.seed, i),
-                        seed=episode_seed(args.seed, i), image_size=args.image_size, cameras=args.cameras)
+                        seed=episode_seed(args.seed, i), image_size=args.image_size, cameras=args.cameras,
+                        expert=args.expert)
             for i, (t, f) in enumerate(zip(tasks, fams))]
 
 

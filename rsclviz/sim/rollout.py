@@ -1,4 +1,8 @@
-"""One demonstration episode: simulate the scripted expert, then draw the stored trajectory.
+"""One demonstration episode: simulate an expert, then draw the stored trajectory.
+
+Two kinds of expert (`EXPERTS`): "scripted" (`rsclviz.sim.experts`: a plan drawn per episode,
+min-jerk timed, tracked in closed loop) and "feedback" (`rsclviz.sim.feedback`: capped
+proportional steps toward phase goals that depend only on what the robot observes).
 
 Generation and replay share the drawing step: images are always rendered from the *stored*
 float32 `observation.joints` and `observation.environment_state`, so re-rendering a dataset's
@@ -28,7 +32,7 @@ from rsclviz.errors import RsclvizError
 from rsclviz.sim import arm
 from rsclviz.sim.env import CONTROL_HZ, TaskEnv, clip_action, expert_rng
 from rsclviz.sim.experts import make_expert
-from rsclviz.sim.geometry import rot_from_6d
+from rsclviz.sim.feedback import make_feedback_expert
 from rsclviz.sim.model import CAMERAS
 from rsclviz.sim.scene_view import SceneView
 from rsclviz.sim.scenes import FAMILIES
@@ -68,6 +72,7 @@ class EpisodeSpec:
     seed: int
     image_size: int = 96
     cameras: tuple[str, ...] = field(default=CAMERAS)
+    expert: str = "scripted"
 
 
 @dataclass
@@ -81,8 +86,12 @@ class Trajectory:
     phases: list[dict[str, Any]]
 
 
-def simulate(task: str, seed: int) -> Trajectory:
-    """Run the task's scripted expert from the seed's randomized initial state (no rendering).
+EXPERTS = {"scripted": make_expert, "feedback": make_feedback_expert}
+
+
+def simulate(task: str, seed: int, expert: str = "scripted") -> Trajectory:
+    """Run the task's `expert` (a key of EXPERTS) from the seed's randomized initial state (no
+    rendering).
 
     With one BLAS thread, whatever the caller's setting: multi-threaded OpenBLAS (seen with
     numpy 1.26's) rounds the experts' small IK products differently from one thread, so an
@@ -91,31 +100,32 @@ def simulate(task: str, seed: int) -> Trajectory:
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):
-        return _simulate(task, seed)
+        return _simulate(task, seed, expert)
 
 
-def _simulate(task: str, seed: int) -> Trajectory:
+def _simulate(task: str, seed: int, kind: str) -> Trajectory:
     env = TaskEnv(task, seed=seed, render=False)
     pos0 = env.data.site_xpos[env.model.site("tcp").id].copy()
     rot0 = env.data.site_xmat[env.model.site("tcp").id].reshape(3, 3).copy()
-    expert = make_expert(task, env.layout, (pos0, rot0), expert_rng(task, seed))
-    T = expert.length
-    cols = {k: np.empty((T, len(v)), np.float64) for k, v in FEATURE_NAMES.items()}
+    expert = EXPERTS[kind](task, env.layout, (pos0, rot0), expert_rng(task, seed))
+    cols = {k: np.empty((expert.length, len(v)), np.float64) for k, v in FEATURE_NAMES.items()}
     phases: list[dict[str, Any]] = []
     obs = env.observation()
-    for t in range(T):
+    T = 0
+    while not expert.done and T < expert.length:
+        t, T = T, T + 1
         if not phases or phases[-1]["name"] != expert.phase:
             phases.append({"name": expert.phase, "start": t})
         cols["observation.state"][t] = obs["state"]
         cols["observation.joints"][t] = obs["joints"]
         cols["observation.environment_state"][t] = obs["env_state"]
-        action = clip_action(expert.act(obs["state"][:3], rot_from_6d(obs["state"][3:9])))
+        action = clip_action(expert.act(obs))
         cols["action"][t] = action
         obs = env.step(action)
         cols["action.joints"][t] = env.joint_targets
     ok, info = env.success()
     env.close()
-    feats = {k: v.astype(np.float32) for k, v in cols.items()}
+    feats = {k: v[:T].astype(np.float32) for k, v in cols.items()}
     return Trajectory(feats, env.layout, ok, {k: round(float(v), 4) for k, v in info.items()}, phases)
 
 
@@ -129,6 +139,7 @@ def episode_meta(spec: EpisodeSpec, traj: Trajectory) -> dict[str, Any]:
         "family_name": FAMILIES[spec.family],
         "variant": spec.variant,
         "seed": spec.seed,
+        "expert": spec.expert,
         "success": traj.success,
         "success_criterion": task.success_criterion,
         "success_info": traj.success_info,
@@ -156,7 +167,7 @@ def render_features(task: str, layout: dict[str, Any], family: int, variant: int
 
 def generate_episode(spec: EpisodeSpec) -> Episode:
     """Simulate and draw one episode (deterministic in `spec`)."""
-    traj = simulate(spec.task, spec.seed)
+    traj = simulate(spec.task, spec.seed, spec.expert)
     images = render_features(spec.task, traj.layout, spec.family, spec.variant, traj.features,
                              image_size=spec.image_size, cameras=spec.cameras)
     ep = Episode(index=spec.index, task=get_task(spec.task).instruction, features=traj.features,
