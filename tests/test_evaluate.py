@@ -138,15 +138,17 @@ def test_dead_workers_raise_instead_of_hanging():
 
 
 def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_policy(tmp_path):
-    """End to end: generate 8 reach demonstrations, train the tiny model on them, and roll it out
-    from the same 8 initial states (--states-from), under 3 evaluation seeds (flow noise). The
-    tiny 32x32 backbone cannot localize new targets (held-out states fail, see the README), so
-    this measures whether training, the checkpoint, action chunking and the rollout work
-    together: a broken link (action units, normalisation, chunk timing, camera order) drops the
-    success rate to the zero policy's 0 (deterministic: 0/8, counted once per evaluation seed). Measured: 19/24 (training seed 0, the one used here;
-    5, 7, 7 per evaluation seed as run here) and 11/24 for training seed 1 (batch 8); most failures
-    end 3-7 cm from the target (2.5 cm needed). The bar: >= 6/24 (25%), which is also one-sided
-    Fisher p < 0.05 against 0/24 if the rollouts were independent (they share 8 initial states)."""
+    """End to end: generate 8 reach demonstrations (feedback expert), train the tiny model on
+    them, and roll it out from the same 8 initial states (--states-from), under 3 evaluation
+    seeds (flow noise). The tiny 32x32 backbone cannot localize new targets (held-out states
+    fail, see the README), so this measures whether training, the checkpoint, action chunking and
+    the rollout work together: a broken link (action units, normalisation, chunk timing, camera
+    order) drops the success rate to the zero policy's 0 (deterministic: 0/8, counted once per
+    evaluation seed). Measured 2026-12-21 at 1500 steps, evaluation batch 4: 18/24 for training seeds 0 and 1
+    (6, 6, 6 and 5, 7, 6 per evaluation seed); the scripted expert's demonstrations give 9/24 at
+    1500 steps and 13/24 at 3000 (seed 0), the reason this test uses the feedback expert. The
+    bar: >= 6/24 (25%), which is also one-sided Fisher p < 0.05 against 0/24 if the rollouts
+    were independent (they share 8 initial states)."""
     from scipy.stats import fisher_exact
 
     from rsclviz.train.pretrain import pretrain_backbone
@@ -157,10 +159,10 @@ def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_polic
 
     data, bb, run = tmp_path / "data", tmp_path / "bb", tmp_path / "run"
     generate(data, make_args(preset=None, episodes=8, tasks="reach", families="0", image_size=32,
-                             seed=0, replay_from=None), workers=1, progress=False)
+                             seed=0, replay_from=None, expert="feedback"), workers=1, progress=False)
     pretrain_backbone(data, bb, size="tiny", steps=50, progress=False)
-    train(data, bb, run, TrainConfig.for_size("tiny", steps=3000, lr=3e-3, batch_size=32, rscl=False,
-                                              ckpt_every=3000), progress=False)
+    train(data, bb, run, TrainConfig.for_size("tiny", steps=1500, lr=3e-3, batch_size=32, rscl=False,
+                                              ckpt_every=1500), progress=False)
     assert main(["evaluate", str(run), "--task", "reach", "--episodes", "8", "--states-from", str(data),
                  "--workers", "1", "--out", str(tmp_path / "ev")]) == 0
     first = json.loads((tmp_path / "ev" / "eval.json").read_text())
