@@ -136,7 +136,7 @@ def main() -> None:
         for est, r2 in res.items():
             rows.append([task, est, *map(fmt, r2)])
         out[task] = {k: [float(x) if np.isfinite(x) else None for x in v] for k, v in res.items()}
-    notes = [f"R^2 per action dimension on the training frames of {ds.root} (every {args.stride}th frame; "
+    notes = [f"R^2 per action dimension on the training frames of {ds.root} (one frame in {args.stride}; "
              f"policies: the first {args.steps} actions of the chunk; k-NN: the next action)",
              "runs: " + ", ".join(f"{k} = {v}" for k, v in runs.items())]
     write_markdown(args.out / f"{args.name}.md", "Policy fit to its demonstrations (R^2)", header, rows, notes)

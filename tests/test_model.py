@@ -104,6 +104,53 @@ def test_coordconv_backbone_sees_where_a_uniform_image_is_not_uniform(tmp_path):
         BackboneConfig.for_size("tiny", coords="yes")
 
 
+def test_spatial_soft_argmax_closed_forms():
+    from rsclviz.model.backbone import spatial_soft_argmax
+
+    one = torch.full((1, 1, 4, 8), -1e4)
+    one[0, 0, 1, 6] = 0.0                                   # row 1, column 6 of a 4 x 8 map
+    np.testing.assert_allclose(spatial_soft_argmax(one, torch.tensor(1.0))[0, 0], [(6.5 / 8) * 2 - 1, (1.5 / 4) * 2 - 1])
+    flat = spatial_soft_argmax(torch.zeros(2, 3, 5, 5), torch.tensor(1.0))
+    assert torch.allclose(flat, torch.zeros(2, 3, 2), atol=1e-7)  # uniform: the image centre
+    two = torch.full((1, 1, 4, 4), -1e4)
+    two[0, 0, 0, 0] = two[0, 0, 3, 3] = 0.0                 # two equal peaks: their midpoint
+    assert torch.allclose(spatial_soft_argmax(two, torch.tensor(1.0)), torch.zeros(1, 1, 2), atol=1e-6)
+    # sub-cell: moving the logits' bump by one pixel moves the keypoint by one pixel (2 / w)
+    x = torch.arange(16.0)
+    bump = lambda c: -((x[None, :] - c) ** 2 + (x[:, None] - 7) ** 2)[None, None] / 4  # noqa: E731
+    a, b = (spatial_soft_argmax(bump(c), torch.tensor(1.0))[0, 0] for c in (5.3, 6.3))
+    assert torch.allclose(b - a, torch.tensor([2 / 16, 0.0]), atol=1e-5)
+
+
+def test_keypoint_token_layout_save_load_and_old_configs(tmp_path):
+    """keypoints=K adds one token per view (last in the view) and K score maps; without it the
+    weights are exactly the old backbone's, and a config written before the field loads as 0."""
+    import json
+
+    kp = Backbone(BackboneConfig.for_size("tiny", cameras=["a", "b"], keypoints=3))
+    plain = Backbone(BackboneConfig.for_size("tiny", cameras=["a", "b"]))
+    assert kp.cfg.tokens_per_view() == plain.cfg.tokens_per_view() + 1
+    assert set(kp.state_dict()) - set(plain.state_dict()) == {
+        "encoder.kp_scores.weight", "encoder.kp_scores.bias", "encoder.kp_log_temperature",
+        "encoder.kp_token.weight", "encoder.kp_token.bias"}
+    assert not any("kp_" in k for k in plain.state_dict())
+    img = torch.randint(0, 256, (2, 2, 32, 32, 3), dtype=torch.uint8)
+    out = kp.encode(img, ["open the door", "reach"])
+    assert out.tokens.shape[1] == kp.num_tokens(2) and out.view_slices[1][1] == out.tokens.shape[1]
+    assert [b - a for a, b in out.view_slices] == [kp.cfg.tokens_per_view()] * 2
+    save_backbone(kp, tmp_path / "k")
+    again = load_backbone(tmp_path / "k")
+    assert again.cfg.keypoints == 3
+    assert torch.equal(again.encode(img, ["open the door", "reach"]).tokens, out.tokens)
+    save_backbone(plain, tmp_path / "p")
+    meta = json.loads((tmp_path / "p" / "backbone.json").read_text())
+    del meta["config"]["keypoints"]
+    (tmp_path / "p" / "backbone.json").write_text(json.dumps(meta))
+    assert load_backbone(tmp_path / "p").cfg.keypoints == 0
+    with pytest.raises(RsclvizError, match="keypoints must be"):
+        BackboneConfig.for_size("tiny", keypoints=-1)
+
+
 def test_backbone_weights_error_without_a_message_is_one_line(tmp_path, monkeypatch):
     """Regression: the message was str(e).splitlines()[0], an IndexError for an exception with
     an empty message; multi-line messages are joined on one line."""

@@ -140,6 +140,21 @@ def test_grounding_backbone_learns_object_positions_and_keeps_its_head(tmp_path)
     assert p.shape == (2, LABEL_DIM) and torch.isfinite(p).all()
 
 
+def test_grounding_with_keypoints_and_detection_scores_only_the_cell_tokens(tmp_path):
+    from rsclviz.model.backbone import load_backbone
+    from rsclviz.train.pretrain import HEAD, image_features, load_head, pretrain_backbone
+
+    data = _generated(tmp_path)
+    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=10, batch_size=8, scenes=10,
+                          objective="grounding", workers=1, progress=False, keypoints=4, detect=1.0)
+    assert s["heldout_scenes"] == 1 and s["heldout_detection_px"] and s["heldout_error"]
+    bb = load_backbone(tmp_path / "bb")
+    assert bb.cfg.keypoints == 4 and bb.cfg.tokens_per_view() == bb.cfg.grid ** 2 + 1
+    head, mean, scale = load_head(tmp_path / "bb" / HEAD)
+    x = torch.zeros(2, len(bb.cameras), 3, bb.cfg.image_size, bb.cfg.image_size)
+    assert head(image_features(bb, x)).shape == (2, LABEL_DIM)   # the head reads the keypoint tokens too
+
+
 def test_objective_and_dataset_errors(tmp_path, make_dataset):
     from rsclviz.train.pretrain import pretrain_backbone
 

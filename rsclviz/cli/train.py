@@ -31,6 +31,8 @@ def pretrain_backbone_cmd(
              "of one episode and camera; default: the size's preset)")] = None,
     detect: Annotated[float, typer.Option(help="grounding: weight of the per-view detection term "
                                                "(each image token scores where each object is; 0: off)")] = 0.0,
+    keypoints: Annotated[int, typer.Option(help="soft-argmax keypoints per view, carried by one more "
+                                                "token per view (0: off)")] = 0,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -41,7 +43,8 @@ def pretrain_backbone_cmd(
         raise RsclvizError(f"{out}: a backbone already exists there")
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
-                                coords=coords, jitter=jitter, positives=positives, detect=detect)
+                                coords=coords, jitter=jitter, positives=positives, detect=detect,
+                                keypoints=keypoints)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

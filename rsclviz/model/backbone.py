@@ -53,6 +53,8 @@ class BackboneConfig:
     channels: tuple[int, ...] = (16, 32, 64)
     coords: bool = False        # CoordConv: x, y planes beside RGB (token features can carry
                                 # where in their cell an object is, which average pooling erases)
+    keypoints: int = 0          # K > 0: one more token per view, from K spatial soft-argmax
+                                # keypoints (image coordinates; Levine et al., 2016)
     text_tokens: int = 8
     vocab_buckets: int = 4096
     cameras: list[str] = field(default_factory=list)  # view order (set from the dataset)
@@ -89,7 +91,7 @@ class BackboneConfig:
         return cfg.validate()
 
     def tokens_per_view(self) -> int:
-        return self.grid * self.grid
+        return self.grid * self.grid + (1 if self.keypoints else 0)
 
     # batch_size 1024: the step holds ~1.6 MB per frame (two augmented views and the CNN's
     # activations), ~1.6 GB at the limit; 100000 tried to allocate 160 GB
@@ -105,6 +107,7 @@ class BackboneConfig:
         check_choice("objective", self.objective, ("simclr", "grounding"), w)
         check_choice("positives", self.positives, POSITIVES, w)
         check_bool("coords", self.coords, w)
+        check_int("keypoints", self.keypoints, 0, 256, w)
         check_int("scenes", self.scenes, 1, 1_000_000, w)
         check_number("jitter", self.jitter, 0, 2, where=w)
         check_number("detect", self.detect, 0, 100, where=w)
@@ -153,10 +156,23 @@ def preprocess(images: torch.Tensor, size: int) -> torch.Tensor:
     return x.mul_(2.0).sub_(1.0)
 
 
+def spatial_soft_argmax(logits: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """Expected pixel position under a softmax over each map: logits [B, K, h, w] -> [B, K, 2]
+    (x, y of the pixel centres in [-1, 1]; Levine et al., 2016). Unlike average pooling into
+    cells it is exact to below a cell and moves smoothly with the object."""
+    b, k, h, w = logits.shape
+    p = (logits.flatten(2) / temperature).softmax(-1).reshape(b, k, h, w)
+    xs = (torch.arange(w, dtype=logits.dtype) + 0.5) / w * 2 - 1
+    ys = (torch.arange(h, dtype=logits.dtype) + 0.5) / h * 2 - 1
+    return torch.stack([(p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)], -1)
+
+
 class ConvEncoder(nn.Module):
-    """[B, 3, S, S] -> tokens [B, grid^2, d]: stride-2 3x3 conv blocks (GroupNorm, GELU), a 1x1
-    conv to d, and average pooling to grid x grid. With `coords` two planes holding each pixel's
-    x and y in [-1, 1] are appended to the input (Liu et al., 2018, CoordConv)."""
+    """[B, 3, S, S] -> tokens [B, grid^2 (+1), d]: stride-2 3x3 conv blocks (GroupNorm, GELU), a
+    1x1 conv to d, and average pooling to grid x grid. With `coords` two planes holding each
+    pixel's x and y in [-1, 1] are appended to the input (Liu et al., 2018, CoordConv). With
+    `keypoints` K > 0, K score maps (a 1x1 conv) on the second-to-last block's finer map give K
+    soft-argmax keypoints, and a linear layer of their 2K coordinates is one more token, last."""
 
     def __init__(self, cfg: BackboneConfig):
         super().__init__()
@@ -169,6 +185,12 @@ class ConvEncoder(nn.Module):
         layers += [nn.Conv2d(c_in, cfg.d, 1)]
         self.net = nn.Sequential(*layers)
         self.grid = cfg.grid
+        if cfg.keypoints:
+            self.kp_at = 3 * max(len(cfg.channels) - 1, 1)    # layers before the finer map's end
+            c_kp = cfg.channels[self.kp_at // 3 - 1]
+            self.kp_scores = nn.Conv2d(c_kp, cfg.keypoints, 1)
+            self.kp_log_temperature = nn.Parameter(torch.zeros(()))
+            self.kp_token = nn.Linear(2 * cfg.keypoints, cfg.d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.coords:
@@ -176,8 +198,13 @@ class ConvEncoder(nn.Module):
             ys = torch.linspace(-1.0, 1.0, h, dtype=x.dtype).view(1, 1, h, 1).expand(b, 1, h, w)
             xs = torch.linspace(-1.0, 1.0, w, dtype=x.dtype).view(1, 1, 1, w).expand(b, 1, h, w)
             x = torch.cat([x, xs, ys], dim=1)
-        f = F.adaptive_avg_pool2d(self.net(x), self.grid)   # [B, d, g, g]
-        return f.flatten(2).transpose(1, 2)                  # [B, g*g, d]
+        if not hasattr(self, "kp_scores"):
+            f = F.adaptive_avg_pool2d(self.net(x), self.grid)   # [B, d, g, g]
+            return f.flatten(2).transpose(1, 2)                  # [B, g*g, d]
+        fine = self.net[:self.kp_at](x)
+        f = F.adaptive_avg_pool2d(self.net[self.kp_at:](fine), self.grid).flatten(2).transpose(1, 2)
+        kp = spatial_soft_argmax(self.kp_scores(fine), self.kp_log_temperature.exp())   # [B, K, 2]
+        return torch.cat([f, self.kp_token(kp.flatten(1)).unsqueeze(1)], 1)          # [B, g*g + 1, d]
 
 
 class Backbone(nn.Module):
@@ -211,7 +238,7 @@ class Backbone(nn.Module):
         return self.cfg.text_tokens + n_views * self.cfg.tokens_per_view()
 
     def encode_views(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 [B, H, W, 3] -> [B, grid^2, d]."""
+        """uint8 [B, H, W, 3] -> [B, tokens_per_view, d]."""
         return self.encoder(preprocess(images, self.cfg.image_size))
 
     @torch.no_grad()

@@ -56,7 +56,8 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       frame_stride: int = 1, progress: bool = True, threads: int = 1,
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
                       scenes: int | None = None, workers: int = 2, coords: bool = False,
-                      jitter: float = 0.0, positives: str | None = None, detect: float = 0.0) -> dict[str, Any]:
+                      jitter: float = 0.0, positives: str | None = None, detect: float = 0.0,
+                      keypoints: int = 0) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -68,12 +69,13 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     CoordConv input (see `BackboneConfig.coords`); `jitter`: grounding's colour-only augmentation
     strength (`photometric_jitter`); `positives`: SimCLR's pairs, "frame" or "episode" (default:
     the config's, see `BackboneConfig.positives`); `detect`: grounding's per-view detection
-    weight (`BackboneConfig.detect`)."""
+    weight (`BackboneConfig.detect`); `keypoints`: soft-argmax keypoints per view, one more
+    token (`BackboneConfig.keypoints`)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords, "jitter": jitter,
-                          "detect": detect}
+                          "detect": detect, "keypoints": keypoints}
     if steps is not None:
         kw["steps"] = steps
     if batch_size is not None:
@@ -423,8 +425,9 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
         tok = model.encoder(photometric_jitter(as_input(idx), cfg.jitter, gj).flatten(0, 1))   # [B*V, G, d]
         p = head(tok.reshape(len(idx), -1))
         loss = ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
-        if scorer is not None:
-            logits = scorer(tok).reshape(len(idx), v, *tok.shape[1:2], -1)               # [B, V, G, O]
+        if scorer is not None:   # the cell tokens (a keypoint token, last, has no cell)
+            cell_tok = tok[:, :cfg.grid ** 2]
+            logits = scorer(cell_tok).reshape(len(idx), v, *cell_tok.shape[1:2], -1)     # [B, V, G, O]
             loss = loss + cfg.detect * detection_loss(logits, cells[idx], seen[idx])
         return loss
 
@@ -443,7 +446,7 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
             if scorer is not None:   # detection: mean cell centre under the scores vs (u, v), in pixels
                 centre = (torch.arange(cfg.grid, dtype=torch.float32) + 0.5) / cfg.grid
                 cu, cv = centre.repeat(cfg.grid), centre.repeat_interleave(cfg.grid)   # token order
-                prob = scorer(toks).transpose(-1, -2).softmax(-1)                      # [n, V, O, G]
+                prob = scorer(toks[:, :, :cfg.grid ** 2]).transpose(-1, -2).softmax(-1)  # [n, V, O, G]
                 guess = torch.stack([prob @ cu, prob @ cv], -1)
                 truth = torch.from_numpy(fr.pixels[vi][..., :2])
                 err = (guess - truth).norm(dim=-1) * cfg.image_size
