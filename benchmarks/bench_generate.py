@@ -1,7 +1,8 @@
 """Demonstration generation: expert success, frames/s and the `paper` preset's wall time and memory.
 
 Prints, in one run:
-1. expert success per task on `--success-seeds` seeds each (physics only, no rendering);
+1. expert success per task on `--success-seeds` seeds each (physics only, no rendering) of the
+   `--expert` (scripted or feedback);
 2. single-process throughput at 96x96 with 3 cameras: simulation and rendering per frame,
    with and without shadows (the default is off);
 3. the `paper` preset (240 episodes, 3 tasks x 4 families, 3 views, 96x96) with `--workers`
@@ -10,7 +11,7 @@ Prints, in one run:
    parent (which streams the dataset writer), dataset size.
 `--contact-sheet PNG` also saves the 3 cameras x 4 families of a mid-episode frame per task.
 
-Usage: python benchmarks/bench_generate.py [--success-seeds 100] [--workers 2] [--preset paper]
+Usage: python benchmarks/bench_generate.py [--success-seeds 100] [--expert scripted] [--workers 2] [--preset paper]
        [--skip-preset] [--contact-sheet /tmp/sim_contact_sheet.png] [--json out.json]
 """
 
@@ -32,17 +33,17 @@ import rsclviz.sim  # noqa: F401  (EGL before mujoco)
 from rsclviz.sim.generate import generate
 from rsclviz.sim.model import CAMERAS
 from rsclviz.sim.plan import PRESETS, make_args
-from rsclviz.sim.rollout import simulate
+from rsclviz.sim.rollout import EXPERTS, simulate
 from rsclviz.sim.scene_view import SceneView
 from rsclviz.sim.scenes import FAMILIES
 from rsclviz.sim.tasks import TASK_NAMES
 
 
-def expert_success(seeds: int) -> dict:
+def expert_success(seeds: int, expert: str = "scripted") -> dict:
     out = {}
     for task in TASK_NAMES:
         t0 = time.perf_counter()
-        runs = [simulate(task, s) for s in range(seeds)]
+        runs = [simulate(task, s, expert) for s in range(seeds)]
         ok = [r.success for r in runs]
         lengths = [len(r.features["action"]) for r in runs]
         out[task] = {"successes": int(sum(ok)), "seeds": seeds, "rate": sum(ok) / seeds,
@@ -116,6 +117,8 @@ def contact_sheet(path: str, size: int = 96, zoom: int = 2) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--success-seeds", type=int, default=100)
+    ap.add_argument("--expert", default="scripted", choices=sorted(EXPERTS),
+                    help="the expert whose success is counted")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--preset", default="paper", choices=sorted(PRESETS))
     ap.add_argument("--skip-preset", action="store_true")
@@ -125,8 +128,8 @@ def main() -> None:
     report: dict = {"cpus": os.cpu_count()}
 
     if a.success_seeds:
-        report["expert_success"] = expert_success(a.success_seeds)
-        print(f"expert success ({a.success_seeds} seeds per task, physics only):")
+        report["expert_success"] = expert_success(a.success_seeds, a.expert)
+        print(f"{a.expert} expert success ({a.success_seeds} seeds per task, physics only):")
         for task, r in report["expert_success"].items():
             print(f"  {task:<11} {r['successes']}/{r['seeds']} ({100 * r['rate']:.1f}%)  frames "
                   f"{r['frames_min']}-{r['frames_max']} (mean {r['frames_mean']:.0f})  "
