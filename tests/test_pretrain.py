@@ -145,7 +145,7 @@ def test_grounding_with_keypoints_and_detection_scores_only_the_cell_tokens(tmp_
     from rsclviz.train.pretrain import HEAD, image_features, load_head, pretrain_backbone
 
     data = _generated(tmp_path)
-    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=10, batch_size=8, scenes=10,
+    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=10, batch_size=8, scenes=6,
                           objective="grounding", workers=1, progress=False, keypoints=4, detect=1.0)
     assert s["heldout_scenes"] == 1 and s["heldout_detection_px"] and s["heldout_error"]
     bb = load_backbone(tmp_path / "bb")
