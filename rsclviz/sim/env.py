@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 
 from rsclviz.sim import arm
-from rsclviz.sim.geometry import rot6d, rot_from_axis_angle
+from rsclviz.sim.geometry import clip_norm, rot6d, rot_from_axis_angle
 from rsclviz.sim.ik import DlsIK
 from rsclviz.sim.model import CAMERAS, TIMESTEP, build_model
 from rsclviz.sim.tasks import TASK_NAMES, get_task
@@ -51,9 +51,7 @@ def clip_action(action: np.ndarray) -> np.ndarray:
     """The action [7] as the environment applies it: delta norms clipped, gripper in [0, 1]."""
     a = np.array(action, np.float64).reshape(7)
     for sl, limit in ((slice(0, 3), MAX_DELTA_POS), (slice(3, 6), MAX_DELTA_ROT)):
-        n = np.linalg.norm(a[sl])
-        if n > limit:
-            a[sl] *= limit / n
+        a[sl] = clip_norm(a[sl], limit)
     a[6] = min(max(a[6], 0.0), 1.0)
     return a
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from rsclviz.sim.arm import TABLE_Z
 from rsclviz.sim.experts import CLOSED, HOME_YAW, OPEN, down, grasp_yaw
-from rsclviz.sim.geometry import axis_angle_from_rot, rot_from_6d
+from rsclviz.sim.geometry import axis_angle_from_rot, clip_norm, rot_from_6d
 from rsclviz.sim.tasks import open_door, pick_place
 
 Pose = tuple[np.ndarray, np.ndarray]  # (position [3], rotation [3, 3])
@@ -37,11 +37,6 @@ MAX_STEP_POS = 0.02    # m per control step (0.4 m/s at 20 Hz)
 MAX_STEP_ROT = 0.1     # rad per control step
 ROT_TOL = 0.08         # rad, arrival
 PHASE_LIMIT = 90       # control steps: a phase that has not arrived by then ends anyway
-
-
-def clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v * (limit / n) if n > limit else v
 
 
 @dataclass

@@ -61,6 +61,12 @@ def slerp_rot(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
     return rot_from_axis_angle(axis_angle_from_rot(R1 @ R0.T) * s) @ R0
 
 
+def clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    """v scaled down to norm `limit` if it is longer (a new array), else v itself."""
+    n = float(np.linalg.norm(v))
+    return v * (limit / n) if n > limit else v
+
+
 def min_jerk(s: float) -> float:
     """Minimum-jerk time scaling of s in [0, 1] (zero velocity and acceleration at both ends)."""
     s = min(max(s, 0.0), 1.0)
