@@ -130,9 +130,9 @@ def test_keypoint_token_layout_save_load_and_old_configs(tmp_path):
     kp = Backbone(BackboneConfig.for_size("tiny", cameras=["a", "b"], keypoints=3))
     plain = Backbone(BackboneConfig.for_size("tiny", cameras=["a", "b"]))
     assert kp.cfg.tokens_per_view() == plain.cfg.tokens_per_view() + 1
-    assert set(kp.state_dict()) - set(plain.state_dict()) == {
-        "encoder.kp_scores.weight", "encoder.kp_scores.bias", "encoder.kp_log_temperature",
-        "encoder.kp_token.weight", "encoder.kp_token.bias"}
+    extra = set(kp.state_dict()) - set(plain.state_dict())
+    assert {k.split(".")[1] for k in extra} == {"kp_net", "kp_log_temperature", "kp_token"}
+    assert kp.encoder.kp_net[-1].out_channels == 3
     assert not any("kp_" in k for k in plain.state_dict())
     img = torch.randint(0, 256, (2, 2, 32, 32, 3), dtype=torch.uint8)
     out = kp.encode(img, ["open the door", "reach"])

@@ -207,3 +207,43 @@ def test_cell_targets_put_the_objects_mean_cell_centre_where_it_is():
     other = detection_loss(torch.zeros(1, 1, g * g, 4), tgt, torch.ones(1, 1, 4, dtype=torch.bool))
     assert other > best + 0.1
     assert detection_loss(torch.zeros(1, 1, g * g, 4), tgt, torch.zeros(1, 1, 4, dtype=torch.bool)) == 0
+
+
+def test_keypoint_maps_trained_to_the_cell_targets_soft_argmax_to_the_object():
+    """The localisation term's layout: score maps equal to the log of `cell_targets` on the map's
+    own grid are `detection_loss`'s minimum, and their soft-argmax (the keypoint token's input) is
+    the annotated pixel position itself; the first N_OBJECTS keypoints are the objects'."""
+    from rsclviz.model.backbone import N_OBJECTS, spatial_soft_argmax
+    from rsclviz.sim.annotated import LABELS
+    from rsclviz.train.pretrain import cell_targets, detection_loss, keypoint_maps
+
+    assert N_OBJECTS == len(LABELS)
+    b, v, k, h = 2, 3, 6, 16
+    g = torch.Generator().manual_seed(0)
+    uv = 0.05 + 0.9 * torch.rand(b, v, N_OBJECTS, 2, generator=g, dtype=torch.float64)  # inside the centres
+    pix = torch.cat([uv, torch.ones(b, v, N_OBJECTS, 1, dtype=torch.float64)], -1)
+    t, vis = cell_targets(pix, h)                                             # [B, V, O, h*h]
+    logits = torch.randn(b * v, k, h, h, generator=g, dtype=torch.float64)
+    logits[:, :N_OBJECTS] = t.clamp(min=1e-12).log().reshape(b * v, N_OBJECTS, h, h)
+    maps = keypoint_maps(logits, b, v)
+    assert maps.shape == (b, v, h * h, N_OBJECTS)
+    best = detection_loss(maps, t, vis)
+    assert torch.isclose(best, -(t * t.clamp(min=1e-12).log()).sum(-1).mean())
+    assert detection_loss(torch.roll(maps, 1, dims=2), t, vis) > best + 0.5   # one cell off: worse
+    kp = spatial_soft_argmax(logits).reshape(b, v, k, 2)[:, :, :N_OBJECTS]
+    assert torch.allclose((kp + 1) / 2, uv, atol=1e-9)
+
+
+def test_grounding_with_located_keypoints_reports_their_pixel_error(tmp_path):
+    from rsclviz.train.pretrain import pretrain_backbone
+
+    data = _generated(tmp_path)
+    with pytest.raises(RsclvizError, match="needs keypoints >= 4"):
+        pretrain_backbone(data, tmp_path / "bb", size="tiny", objective="grounding", progress=False,
+                          keypoints=3, locate=1.0)
+    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=10, batch_size=8, scenes=6,
+                          objective="grounding", workers=1, progress=False, keypoints=4, locate=1.0)
+    px = s["heldout_keypoint_px"]
+    assert px and all(0 <= e <= 32 * 2 ** 0.5 for e in px.values())   # within the 32-pixel view
+    meta = json.loads((tmp_path / "bb" / "backbone.json").read_text())
+    assert meta["config"]["locate"] == 1.0

@@ -33,6 +33,9 @@ def pretrain_backbone_cmd(
                                                "(each image token scores where each object is; 0: off)")] = 0.0,
     keypoints: Annotated[int, typer.Option(help="soft-argmax keypoints per view, carried by one more "
                                                 "token per view (0: off)")] = 0,
+    locate: Annotated[float, typer.Option(help="grounding: weight of the keypoint localisation term "
+                                               "(keypoint k trained to where object k appears; needs "
+                                               "--keypoints 4 or more; 0: off)")] = 0.0,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -44,7 +47,7 @@ def pretrain_backbone_cmd(
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
                                 coords=coords, jitter=jitter, positives=positives, detect=detect,
-                                keypoints=keypoints)
+                                keypoints=keypoints, locate=locate)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

@@ -39,6 +39,7 @@ from rsclviz.validate import MAX_SEED, check_bool, check_choice, check_int, chec
 from rsclviz.io import one_line
 
 POSITIVES = ("frame", "episode")
+N_OBJECTS = 4       # task objects with annotations (rsclviz.sim.annotated.LABELS; a test checks)
 WEIGHTS = "backbone.safetensors"
 META = "backbone.json"
 FORMAT = 1
@@ -67,6 +68,9 @@ class BackboneConfig:
     jitter: float = 0.0         # grounding: photometric jitter strength (0: off; positions kept)
     detect: float = 0.0         # grounding: weight of the per-view detection term (0: off): each
                                 # image token scores how near its cell each object appears
+    locate: float = 0.0         # grounding: weight of the keypoint localisation term (0: off):
+                                # keypoint k's score map is trained towards where task object k
+                                # (annotated.LABELS order) appears in each view; needs keypoints >= 4
     proj_dim: int = 64          # simclr
     temperature: float = 0.2
     steps: int = 200
@@ -111,6 +115,10 @@ class BackboneConfig:
         check_int("scenes", self.scenes, 1, 1_000_000, w)
         check_number("jitter", self.jitter, 0, 2, where=w)
         check_number("detect", self.detect, 0, 100, where=w)
+        check_number("locate", self.locate, 0, 100, where=w)
+        if self.locate > 0 and self.keypoints < N_OBJECTS:
+            raise RsclvizError(f"{w}: locate > 0 trains one keypoint per task object and needs "
+                               f"keypoints >= {N_OBJECTS} (got {self.keypoints})")
         check_number("lr", self.lr, 0, open_lo=True, where=w)
         check_number("temperature", self.temperature, 0, open_lo=True, where=w)
         return self
@@ -156,7 +164,7 @@ def preprocess(images: torch.Tensor, size: int) -> torch.Tensor:
     return x.mul_(2.0).sub_(1.0)
 
 
-def spatial_soft_argmax(logits: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+def spatial_soft_argmax(logits: torch.Tensor, temperature: torch.Tensor | float = 1.0) -> torch.Tensor:
     """Expected pixel position under a softmax over each map: logits [B, K, h, w] -> [B, K, 2]
     (x, y of the pixel centres in [-1, 1]; Levine et al., 2016). Unlike average pooling into
     cells it is exact to below a cell and moves smoothly with the object."""
@@ -171,8 +179,9 @@ class ConvEncoder(nn.Module):
     """[B, 3, S, S] -> tokens [B, grid^2 (+1), d]: stride-2 3x3 conv blocks (GroupNorm, GELU), a
     1x1 conv to d, and average pooling to grid x grid. With `coords` two planes holding each
     pixel's x and y in [-1, 1] are appended to the input (Liu et al., 2018, CoordConv). With
-    `keypoints` K > 0, K score maps (a 1x1 conv) on the second-to-last block's finer map give K
-    soft-argmax keypoints, and a linear layer of their 2K coordinates is one more token, last."""
+    `keypoints` K > 0, a branch on the second-to-last block's finer map (two stride-1 3x3 conv
+    blocks, a 1x1 conv) gives K score maps, their soft-argmax K keypoints, and a linear layer of
+    the 2K coordinates is one more token, last."""
 
     def __init__(self, cfg: BackboneConfig):
         super().__init__()
@@ -185,26 +194,34 @@ class ConvEncoder(nn.Module):
         layers += [nn.Conv2d(c_in, cfg.d, 1)]
         self.net = nn.Sequential(*layers)
         self.grid = cfg.grid
+        self.keypoints = cfg.keypoints
         if cfg.keypoints:
             self.kp_at = 3 * max(len(cfg.channels) - 1, 1)    # layers before the finer map's end
-            c_kp = cfg.channels[self.kp_at // 3 - 1]
-            self.kp_scores = nn.Conv2d(c_kp, cfg.keypoints, 1)
+            c = cfg.channels[self.kp_at // 3 - 1]
+            block = lambda: [nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(min(8, c), c), nn.GELU()]  # noqa: E731
+            self.kp_net = nn.Sequential(*block(), *block(), nn.Conv2d(c, cfg.keypoints, 1))
             self.kp_log_temperature = nn.Parameter(torch.zeros(()))
             self.kp_token = nn.Linear(2 * cfg.keypoints, cfg.d)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(tokens [B, grid^2 (+1), d], keypoint score maps [B, K, h, w] already divided by the
+        temperature, or None without keypoints)."""
         if self.coords:
             b, _, h, w = x.shape
             ys = torch.linspace(-1.0, 1.0, h, dtype=x.dtype).view(1, 1, h, 1).expand(b, 1, h, w)
             xs = torch.linspace(-1.0, 1.0, w, dtype=x.dtype).view(1, 1, 1, w).expand(b, 1, h, w)
             x = torch.cat([x, xs, ys], dim=1)
-        if not hasattr(self, "kp_scores"):
-            f = F.adaptive_avg_pool2d(self.net(x), self.grid)   # [B, d, g, g]
-            return f.flatten(2).transpose(1, 2)                  # [B, g*g, d]
-        fine = self.net[:self.kp_at](x)
-        f = F.adaptive_avg_pool2d(self.net[self.kp_at:](fine), self.grid).flatten(2).transpose(1, 2)
-        kp = spatial_soft_argmax(self.kp_scores(fine), self.kp_log_temperature.exp())   # [B, K, 2]
-        return torch.cat([f, self.kp_token(kp.flatten(1)).unsqueeze(1)], 1)          # [B, g*g + 1, d]
+        fine = self.net[:self.kp_at](x) if self.keypoints else x
+        f = self.net[self.kp_at:](fine) if self.keypoints else self.net(x)
+        f = F.adaptive_avg_pool2d(f, self.grid).flatten(2).transpose(1, 2)   # [B, g*g, d]
+        if not self.keypoints:
+            return f, None
+        logits = self.kp_net(fine) / self.kp_log_temperature.exp()
+        kp = spatial_soft_argmax(logits)                                      # [B, K, 2]
+        return torch.cat([f, self.kp_token(kp.flatten(1)).unsqueeze(1)], 1), logits
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features(x)[0]
 
 
 class Backbone(nn.Module):

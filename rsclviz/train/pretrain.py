@@ -38,7 +38,8 @@ from safetensors.torch import load_file, save_file
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_path, check_output_dir, removed_on_failure, write_json, write_text
-from rsclviz.model.backbone import META, Backbone, BackboneConfig, preprocess, save_backbone
+from rsclviz.model.backbone import (META, N_OBJECTS, Backbone, BackboneConfig, preprocess, save_backbone,
+                                    spatial_soft_argmax)
 from rsclviz.progress import make_progress
 from rsclviz.validate import MAX_THREADS, MAX_WORKERS, check_int
 
@@ -57,7 +58,7 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
                       scenes: int | None = None, workers: int = 2, coords: bool = False,
                       jitter: float = 0.0, positives: str | None = None, detect: float = 0.0,
-                      keypoints: int = 0) -> dict[str, Any]:
+                      keypoints: int = 0, locate: float = 0.0) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -70,12 +71,13 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     strength (`photometric_jitter`); `positives`: SimCLR's pairs, "frame" or "episode" (default:
     the config's, see `BackboneConfig.positives`); `detect`: grounding's per-view detection
     weight (`BackboneConfig.detect`); `keypoints`: soft-argmax keypoints per view, one more
-    token (`BackboneConfig.keypoints`)."""
+    token (`BackboneConfig.keypoints`); `locate`: grounding's keypoint localisation weight
+    (`BackboneConfig.locate`)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords, "jitter": jitter,
-                          "detect": detect, "keypoints": keypoints}
+                          "detect": detect, "keypoints": keypoints, "locate": locate}
     if steps is not None:
         kw["steps"] = steps
     if batch_size is not None:
@@ -344,6 +346,12 @@ def detection_loss(logits: torch.Tensor, target: torch.Tensor, visible: torch.Te
     return (ce * visible).sum() / n.clamp(min=1)
 
 
+def keypoint_maps(logits: torch.Tensor, b: int, v: int) -> torch.Tensor:
+    """The first N_OBJECTS keypoints' score maps [B * V, K, h, w] -> [B, V, h * w, N_OBJECTS]
+    (`detection_loss`'s layout: cells in row-major order, as `cell_targets` on an h x h grid)."""
+    return logits[:, :N_OBJECTS].flatten(2).transpose(1, 2).reshape(b, v, -1, N_OBJECTS)
+
+
 def photometric_jitter(x: torch.Tensor, strength: float, g: torch.Generator) -> torch.Tensor:
     """Colour-only augmentation of views [B, V, 3, S, S] in [-1, 1] (every pixel stays where it
     is, so object positions keep their labels): per view a brightness offset and contrast
@@ -420,22 +428,28 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
     seen &= torch.from_numpy(fr.mask[:, [sl.start for sl in label_slices().values()]] > 0)[:, None, :]
     scorer = nn.Linear(cfg.d, cells.shape[2]) if cfg.detect > 0 else None
 
+    pixels = torch.from_numpy(fr.pixels).double()
+
     def loss_fn() -> torch.Tensor:
         idx = g.choice(tr, cfg.batch_size)
-        tok = model.encoder(photometric_jitter(as_input(idx), cfg.jitter, gj).flatten(0, 1))   # [B*V, G, d]
-        p = head(tok.reshape(len(idx), -1))
+        tok, kp_logits = model.encoder.features(photometric_jitter(as_input(idx), cfg.jitter, gj).flatten(0, 1))
+        p = head(tok.reshape(len(idx), -1))                                          # tok [B*V, G(+1), d]
         loss = ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
         if scorer is not None:   # the cell tokens (a keypoint token, last, has no cell)
             cell_tok = tok[:, :cfg.grid ** 2]
             logits = scorer(cell_tok).reshape(len(idx), v, *cell_tok.shape[1:2], -1)     # [B, V, G, O]
             loss = loss + cfg.detect * detection_loss(logits, cells[idx], seen[idx])
+        if cfg.locate > 0:       # keypoint k's map against where object k is, on the map's own grid
+            maps = keypoint_maps(kp_logits, len(idx), v)                                # [B, V, G', O]
+            fine, _ = cell_targets(pixels[idx], kp_logits.shape[-1])
+            loss = loss + cfg.locate * detection_loss(maps, fine.float(), seen[idx])
         return loss
 
     params = list(model.encoder.parameters()) + list(head.parameters())
     if scorer is not None:
         params += list(scorer.parameters())
     log, elapsed = _optimize(params, cfg, loss_fn, "pretrain-backbone (grounding)", progress)
-    errors, detection = {}, {}
+    errors, detection, keypoint_px = {}, {}, {}
     if val.any():  # the head on held-out scenes: RMSE per object (cm), and predicting the mean
         vi = np.flatnonzero(val)
         model.eval()
@@ -443,6 +457,13 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
             toks = torch.cat([model.encoder(as_input(vi[s:s + 256]).flatten(0, 1)).reshape(len(vi[s:s + 256]), v, -1, cfg.d)
                               for s in range(0, len(vi), 256)])                          # [n, V, G, d]
             pv = head(toks.reshape(len(vi), -1))
+            if cfg.locate > 0:       # the supervised keypoints' soft-argmax vs (u, v), in pixels
+                kp = torch.cat([spatial_soft_argmax(model.encoder.features(as_input(vi[s:s + 256]).flatten(0, 1))[1])
+                                for s in range(0, len(vi), 256)]).reshape(len(vi), v, -1, 2)[:, :, :N_OBJECTS]
+                err = ((kp + 1) / 2 - torch.from_numpy(fr.pixels[vi][..., :2])).norm(dim=-1) * cfg.image_size
+                ok = seen[vi]
+                keypoint_px = {name: round(float(err[..., k][ok[..., k]].mean()), 2)
+                               for k, name in enumerate(label_slices()) if ok[..., k].any()}
             if scorer is not None:   # detection: mean cell centre under the scores vs (u, v), in pixels
                 centre = (torch.arange(cfg.grid, dtype=torch.float32) + 0.5) / cfg.grid
                 cu, cv = centre.repeat(cfg.grid), centre.repeat_interleave(cfg.grid)   # token order
@@ -464,7 +485,8 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
     summary = _finish(model, out, log, elapsed, ds,
                       {"scenes": cfg.scenes, "frames": int(n), "tasks": tasks, "families": fams,
                        "render_s": round(t_render, 1), "heldout_scenes": int(len(np.unique(fr.episode[val]))),
-                       "heldout_error": errors, **({"heldout_detection_px": detection} if detection else {})})
+                       "heldout_error": errors, **({"heldout_detection_px": detection} if detection else {}),
+                       **({"heldout_keypoint_px": keypoint_px} if keypoint_px else {})})
     save_head(head, mu, Path(out) / HEAD)
     return summary
 
