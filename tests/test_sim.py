@@ -336,3 +336,30 @@ def test_projection_lands_on_the_rendered_object():
     behind = view.data.cam_xpos[cam] + view.data.cam_xmat[cam].reshape(3, 3)[:, 2]  # +z: behind
     assert view.project(behind[None])[0, 0, 2] < 0
     env.close()
+
+
+def test_the_reach_target_is_the_only_thing_of_its_colour_in_every_family():
+    """A detector can key on the target's colour: in every family's shoulder views (3 variants,
+    props included) no pixel of the scene drawn without the target lies within 60 (RGB, 0-255) of
+    the target's median colour. The earlier orange target failed this on family 0's oak planks
+    (~2000 pixels) and family 3's terracotta; its detector missed it in 23% of family-0 views."""
+    checked = 0
+    for family in range(4):
+        for variant in range(3):
+            env = TaskEnv("reach", family=family, variant=variant, seed=20 + variant, image_size=96)
+            view = env.view
+            view.set_qpos(env.data.qpos)
+            with_target = view.render()
+            view.relayout({**env.layout, "target": [5.0, 5.0, -5.0]})
+            view.set_qpos(env.data.qpos)
+            without = view.render()
+            for cam in view.cameras:
+                mask = np.abs(with_target[cam].astype(int) - without[cam].astype(int)).sum(-1) > 30
+                if cam == "wrist" or mask.sum() < 2:     # occluded by the arm in its start pose
+                    continue
+                key = np.median(with_target[cam][mask].astype(float), 0)
+                near = np.linalg.norm(without[cam].astype(float) - key, axis=-1) < 60
+                assert not near.any(), (family, variant, cam, int(near.sum()))
+                checked += 1
+            env.close()
+    assert checked >= 16

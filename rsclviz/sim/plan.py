@@ -32,7 +32,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # tasks and all four families (~100 frames each, 3 views, 96x96)
     "paper": {"episodes": 240},
 }
-FORMAT_VERSION = 2  # of the staging folder; bump when episode contents change (2: family-styled scenes)
+FORMAT_VERSION = 3  # of the staging folder; bump when episode contents change (2: family-styled
+                    # scenes; 3: a magenta reach target and half-saturated props)
 MIN_IMAGE, MAX_IMAGE = 16, 1024
 VARIANT_STRIDE = 1_000_000
 

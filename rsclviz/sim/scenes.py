@@ -363,7 +363,8 @@ def _distractors(b: _Builder, family: int) -> None:
     for _ in range(int(rng.integers(0, 6))):
         (x0, x1), (y0, y1) = zones[rng.integers(len(zones))]
         x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
-        rgba = _rgb(rng.uniform(0.05, 0.95, 3))
+        c = rng.uniform(0.05, 0.95, 3)
+        rgba = _rgb(0.5 * c + 0.5 * c.mean())   # half-saturated: never a task marker's pure hue
         kind = rng.integers(4)
         if kind == 0:    # cup / can
             r, h = rng.uniform(0.03, 0.045), rng.uniform(0.04, 0.07)

@@ -16,7 +16,9 @@ from rsclviz.sim.tasks.base import Task
 
 TARGET_R = 0.02
 REACH_TOL = 0.025
-TARGET_RGBA = "0.95 0.55 0.05 1"
+TARGET_RGBA = "0.90 0.10 0.85 1"   # magenta: no family palette, burner or prop has it
+                                    # (orange was camouflaged on family 0's oak and by family
+                                    # 2's burners: a grounding detector missed it in 23% of views)
 REGION = ((0.34, 0.60), (-0.25, 0.25), (0.08, 0.30))  # x, y, z above the table
 
 
