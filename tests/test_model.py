@@ -131,7 +131,7 @@ def test_keypoint_token_layout_save_load_and_old_configs(tmp_path):
     plain = Backbone(BackboneConfig.for_size("tiny", cameras=["a", "b"]))
     assert kp.cfg.tokens_per_view() == plain.cfg.tokens_per_view() + 1
     extra = set(kp.state_dict()) - set(plain.state_dict())
-    assert {k.split(".")[1] for k in extra} == {"kp_net", "kp_log_temperature", "kp_token"}
+    assert {k.split(".")[1] for k in extra} == {"kp_net", "kp_context", "kp_log_temperature", "kp_token"}
     assert kp.encoder.kp_net[-1].out_channels == 3
     assert not any("kp_" in k for k in plain.state_dict())
     img = torch.randint(0, 256, (2, 2, 32, 32, 3), dtype=torch.uint8)
@@ -149,6 +149,33 @@ def test_keypoint_token_layout_save_load_and_old_configs(tmp_path):
     assert load_backbone(tmp_path / "p").cfg.keypoints == 0
     with pytest.raises(RsclvizError, match="keypoints must be"):
         BackboneConfig.for_size("tiny", keypoints=-1)
+
+
+def test_fused_token_is_last_reads_every_view_and_keeps_its_camera_order(tmp_path):
+    """fuse adds one token after the views: it changes when any view changes, while each view's
+    own tokens depend on that view only; saved and loaded it is the same; it refuses another
+    camera order, and needs keypoints."""
+    bb = Backbone(BackboneConfig.for_size("tiny", cameras=["a", "b"], keypoints=4, fuse=True))
+    g = torch.Generator().manual_seed(0)
+    img = torch.randint(0, 256, (2, 2, 32, 32, 3), dtype=torch.uint8, generator=g)
+    out = bb.encode(img, ["reach", "reach"])
+    assert out.tokens.shape[1] == bb.num_tokens(2) == bb.cfg.text_tokens + 2 * bb.cfg.tokens_per_view() + 1
+    assert out.view_slices[-1][1] == out.tokens.shape[1] - 1           # the fused token is last
+    other = img.clone()
+    other[:, 1] = torch.randint(0, 256, other[:, 1].shape, dtype=torch.uint8, generator=g)
+    out2 = bb.encode(other, ["reach", "reach"])
+    (s0, e0), (s1, e1) = out.view_slices
+    assert torch.equal(out.tokens[:, s0:e0], out2.tokens[:, s0:e0])     # view 0 untouched
+    assert not torch.allclose(out.tokens[:, s1:e1], out2.tokens[:, s1:e1])
+    assert not torch.allclose(out.tokens[:, -1], out2.tokens[:, -1])    # the fused token reads view 1
+    save_backbone(bb, tmp_path / "f")
+    again = load_backbone(tmp_path / "f")
+    assert again.cfg.fuse and torch.equal(again.encode(img, ["reach", "reach"]).tokens, out.tokens)
+    again.set_cameras(["a", "b"])
+    with pytest.raises(RsclvizError, match="fuses the views"):
+        again.set_cameras(["b", "a"])
+    with pytest.raises(RsclvizError, match="fuse reads the views' keypoints"):
+        BackboneConfig.for_size("tiny", cameras=["a"], fuse=True)
 
 
 def test_backbone_weights_error_without_a_message_is_one_line(tmp_path, monkeypatch):

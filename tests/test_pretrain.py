@@ -242,8 +242,17 @@ def test_grounding_with_located_keypoints_reports_their_pixel_error(tmp_path):
         pretrain_backbone(data, tmp_path / "bb", size="tiny", objective="grounding", progress=False,
                           keypoints=3, locate=1.0)
     s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=10, batch_size=8, scenes=6,
-                          objective="grounding", workers=1, progress=False, keypoints=4, locate=1.0)
+                          objective="grounding", workers=1, progress=False, keypoints=4, locate=1.0,
+                          fuse=True, detect=1.0)
     px = s["heldout_keypoint_px"]
+    assert s["heldout_detection_px"] and s["heldout_error"]
     assert px and all(0 <= e <= 32 * 2 ** 0.5 for e in px.values())   # within the 32-pixel view
     meta = json.loads((tmp_path / "bb" / "backbone.json").read_text())
-    assert meta["config"]["locate"] == 1.0
+    assert meta["config"]["locate"] == 1.0 and meta["config"]["fuse"] is True
+    from rsclviz.model.backbone import load_backbone
+    from rsclviz.train.pretrain import HEAD, image_features, load_head
+
+    bb = load_backbone(tmp_path / "bb")
+    head, mean, scale = load_head(tmp_path / "bb" / HEAD)     # the head reads the fused token too
+    x = torch.zeros(2, len(bb.cameras), 3, bb.cfg.image_size, bb.cfg.image_size)
+    assert head(image_features(bb, x)).shape == (2, LABEL_DIM)

@@ -36,6 +36,8 @@ def pretrain_backbone_cmd(
     locate: Annotated[float, typer.Option(help="grounding: weight of the keypoint localisation term "
                                                "(keypoint k trained to where object k appears; needs "
                                                "--keypoints 4 or more; 0: off)")] = 0.0,
+    fuse: Annotated[bool, typer.Option(help="one more token after the views, an MLP over every view's "
+                                            "keypoints (needs --keypoints)")] = False,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -47,7 +49,7 @@ def pretrain_backbone_cmd(
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
                                 coords=coords, jitter=jitter, positives=positives, detect=detect,
-                                keypoints=keypoints, locate=locate)
+                                keypoints=keypoints, locate=locate, fuse=fuse)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

@@ -10,6 +10,7 @@ It plays the paper's pre-trained VLM, whose embeddings are dominated by visual a
     bb = load_backbone("backbones/quick")            # native dir or a Hugging Face vision model dir
     out = bb.encode(images, texts)                   # images uint8 [B, V, H, W, 3], texts list[str]
     out.tokens                                       # float32 [B, N, d], N = text_tokens + V * grid^2
+                                                     # (+ V keypoint tokens, + 1 fused token: see config)
     out.view_slices                                  # [(start, stop)] per view: tokens of view v
 
 Pre-training (`rsclviz.train.pretrain`: SimCLR on the dataset's frames, or grounding on annotated
@@ -68,6 +69,10 @@ class BackboneConfig:
     jitter: float = 0.0         # grounding: photometric jitter strength (0: off; positions kept)
     detect: float = 0.0         # grounding: weight of the per-view detection term (0: off): each
                                 # image token scores how near its cell each object appears
+    fuse: bool = False          # one more token after the views: an MLP over every view's keypoints
+                                # (coordinates and peak log-probabilities), so that where an object is
+                                # hidden in one view the others can say where it is (a VLM's tokens
+                                # mix its views); needs keypoints and a fixed camera order
     locate: float = 0.0         # grounding: weight of the keypoint localisation term (0: off):
                                 # keypoint k's score map is trained towards where task object k
                                 # (annotated.LABELS order) appears in each view; needs keypoints >= 4
@@ -116,6 +121,9 @@ class BackboneConfig:
         check_number("jitter", self.jitter, 0, 2, where=w)
         check_number("detect", self.detect, 0, 100, where=w)
         check_number("locate", self.locate, 0, 100, where=w)
+        check_bool("fuse", self.fuse, w)
+        if self.fuse and not self.keypoints:
+            raise RsclvizError(f"{w}: fuse reads the views' keypoints and needs keypoints > 0")
         if self.locate > 0 and self.keypoints < N_OBJECTS:
             raise RsclvizError(f"{w}: locate > 0 trains one keypoint per task object and needs "
                                f"keypoints >= {N_OBJECTS} (got {self.keypoints})")
@@ -178,10 +186,13 @@ def spatial_soft_argmax(logits: torch.Tensor, temperature: torch.Tensor | float 
 class ConvEncoder(nn.Module):
     """[B, 3, S, S] -> tokens [B, grid^2 (+1), d]: stride-2 3x3 conv blocks (GroupNorm, GELU), a
     1x1 conv to d, and average pooling to grid x grid. With `coords` two planes holding each
-    pixel's x and y in [-1, 1] are appended to the input (Liu et al., 2018, CoordConv). With
-    `keypoints` K > 0, a branch on the second-to-last block's finer map (two stride-1 3x3 conv
-    blocks, a 1x1 conv) gives K score maps, their soft-argmax K keypoints, and a linear layer of
-    the 2K coordinates is one more token, last."""
+    pixel's x and y in [-1, 1] are appended to the input (Liu et al., 2018, CoordConv).
+
+    With `keypoints` K > 0, K score maps at half the input resolution (the first block's map, two
+    stride-1 3x3 conv blocks and a 1x1 conv: fine but with a small receptive field) plus a 1x1
+    conv of the last map, upsampled (coarse, with the whole view's context: which of two
+    look-alikes is the task object), give K soft-argmax keypoints, and a linear layer of their 2K
+    coordinates is one more token, last."""
 
     def __init__(self, cfg: BackboneConfig):
         super().__init__()
@@ -196,32 +207,40 @@ class ConvEncoder(nn.Module):
         self.grid = cfg.grid
         self.keypoints = cfg.keypoints
         if cfg.keypoints:
-            self.kp_at = 3 * max(len(cfg.channels) - 1, 1)    # layers before the finer map's end
-            c = cfg.channels[self.kp_at // 3 - 1]
+            c = cfg.channels[0]
             block = lambda: [nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(min(8, c), c), nn.GELU()]  # noqa: E731
             self.kp_net = nn.Sequential(*block(), *block(), nn.Conv2d(c, cfg.keypoints, 1))
+            self.kp_context = nn.Conv2d(cfg.d, cfg.keypoints, 1)
             self.kp_log_temperature = nn.Parameter(torch.zeros(()))
             self.kp_token = nn.Linear(2 * cfg.keypoints, cfg.d)
 
     def features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(tokens [B, grid^2 (+1), d], keypoint score maps [B, K, h, w] already divided by the
-        temperature, or None without keypoints)."""
+        """(tokens [B, grid^2 (+1), d], keypoint score maps [B, K, S/2, S/2] already divided by
+        the temperature, or None without keypoints)."""
         if self.coords:
             b, _, h, w = x.shape
             ys = torch.linspace(-1.0, 1.0, h, dtype=x.dtype).view(1, 1, h, 1).expand(b, 1, h, w)
             xs = torch.linspace(-1.0, 1.0, w, dtype=x.dtype).view(1, 1, 1, w).expand(b, 1, h, w)
             x = torch.cat([x, xs, ys], dim=1)
-        fine = self.net[:self.kp_at](x) if self.keypoints else x
-        f = self.net[self.kp_at:](fine) if self.keypoints else self.net(x)
-        f = F.adaptive_avg_pool2d(f, self.grid).flatten(2).transpose(1, 2)   # [B, g*g, d]
         if not self.keypoints:
-            return f, None
-        logits = self.kp_net(fine) / self.kp_log_temperature.exp()
+            return F.adaptive_avg_pool2d(self.net(x), self.grid).flatten(2).transpose(1, 2), None
+        fine = self.net[:3](x)                                                # [B, c0, S/2, S/2]
+        last = self.net[3:](fine)                                             # [B, d, S/2^n, S/2^n]
+        f = F.adaptive_avg_pool2d(last, self.grid).flatten(2).transpose(1, 2)  # [B, g*g, d]
+        context = F.interpolate(self.kp_context(last), size=fine.shape[-2:], mode="bilinear", align_corners=False)
+        logits = (self.kp_net(fine) + context) / self.kp_log_temperature.exp()
         kp = spatial_soft_argmax(logits)                                      # [B, K, 2]
         return torch.cat([f, self.kp_token(kp.flatten(1)).unsqueeze(1)], 1), logits
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.features(x)[0]
+
+
+def keypoint_evidence(logits: torch.Tensor) -> torch.Tensor:
+    """Score maps [B, K, h, w] -> [B, K, 3]: each keypoint's soft-argmax (x, y in [-1, 1]) and its
+    map's peak log-probability (near 0: one sharp peak; near -log(h w): nothing seen)."""
+    peak = logits.flatten(2).log_softmax(-1).amax(-1, keepdim=True)
+    return torch.cat([spatial_soft_argmax(logits), peak], -1)
 
 
 class Backbone(nn.Module):
@@ -234,6 +253,12 @@ class Backbone(nn.Module):
         self.cfg = cfg
         self.d = cfg.d
         self.encoder = ConvEncoder(cfg)
+        if cfg.fuse:
+            if not cfg.cameras:
+                raise RsclvizError("backbone config: fuse needs the camera order (cameras) to build its MLP")
+            n_in, hidden = len(cfg.cameras) * cfg.keypoints * 3, 256
+            self.fuse = nn.Sequential(nn.Linear(n_in, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+                                      nn.Linear(hidden, cfg.d))
         g = torch.Generator().manual_seed(cfg.seed + 7919)
         words = torch.randn(cfg.vocab_buckets, cfg.d, generator=g) * 0.5
         words[0] = 0.0  # padding
@@ -245,6 +270,9 @@ class Backbone(nn.Module):
         return list(self.cfg.cameras)
 
     def set_cameras(self, cameras: list[str]) -> None:
+        if self.cfg.fuse and list(cameras) != list(self.cfg.cameras):
+            raise RsclvizError(f"this backbone fuses the views {self.cfg.cameras} in that order; "
+                               f"cannot use it with {list(cameras)}")
         self.cfg.cameras = list(cameras)
 
     def layout(self, n_views: int) -> tuple[tuple[int, int], list[tuple[int, int]]]:
@@ -252,19 +280,31 @@ class Backbone(nn.Module):
         return (0, t), [(t + v * k, t + (v + 1) * k) for v in range(n_views)]
 
     def num_tokens(self, n_views: int) -> int:
-        return self.cfg.text_tokens + n_views * self.cfg.tokens_per_view()
+        return self.cfg.text_tokens + n_views * self.cfg.tokens_per_view() + int(self.cfg.fuse)
 
     def encode_views(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 [B, H, W, 3] -> [B, tokens_per_view, d]."""
+        """uint8 [B, H, W, 3] -> [B, tokens_per_view, d]: one view's tokens (no fused token)."""
         return self.encoder(preprocess(images, self.cfg.image_size))
+
+    def image_tokens(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Preprocessed views [B, V, 3, S, S] -> (image tokens [B, V * tokens_per_view (+1), d]:
+        each view's, then the fused token; keypoint score maps [B * V, K, h, w] or None)."""
+        b, v = x.shape[:2]
+        tok, logits = self.encoder.features(x.flatten(0, 1))
+        tok = tok.reshape(b, v * tok.shape[1], self.d)
+        if self.cfg.fuse:
+            if v != len(self.cfg.cameras):
+                raise RsclvizError(f"this backbone fuses {len(self.cfg.cameras)} views; got {v}")
+            tok = torch.cat([tok, self.fuse(keypoint_evidence(logits).reshape(b, -1)).unsqueeze(1)], 1)
+        return tok, logits
 
     @torch.no_grad()
     def encode(self, images: torch.Tensor | np.ndarray, texts: Sequence[str]) -> BackboneOutput:
         """images uint8 [B, V, H, W, 3] (views in `cameras` order), texts: B instructions."""
         images = torch.as_tensor(images)
         b, v = images.shape[:2]
-        img = self.encode_views(images.reshape(b * v, *images.shape[2:]))
-        img = img.reshape(b, v * img.shape[1], self.d)
+        x = preprocess(images.reshape(b * v, *images.shape[2:]), self.cfg.image_size)
+        img, _ = self.image_tokens(x.reshape(b, v, *x.shape[1:]))
         txt = self.words(word_ids(texts, self.cfg.text_tokens, self.cfg.vocab_buckets))
         tokens = torch.cat([txt, img], dim=1)
         tokens = tokens + sinusoid(tokens.shape[1], self.d)

@@ -58,7 +58,7 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
                       scenes: int | None = None, workers: int = 2, coords: bool = False,
                       jitter: float = 0.0, positives: str | None = None, detect: float = 0.0,
-                      keypoints: int = 0, locate: float = 0.0) -> dict[str, Any]:
+                      keypoints: int = 0, locate: float = 0.0, fuse: bool = False) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -72,12 +72,13 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     the config's, see `BackboneConfig.positives`); `detect`: grounding's per-view detection
     weight (`BackboneConfig.detect`); `keypoints`: soft-argmax keypoints per view, one more
     token (`BackboneConfig.keypoints`); `locate`: grounding's keypoint localisation weight
-    (`BackboneConfig.locate`)."""
+    (`BackboneConfig.locate`); `fuse`: one more token from every view's keypoints
+    (`BackboneConfig.fuse`)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords, "jitter": jitter,
-                          "detect": detect, "keypoints": keypoints, "locate": locate}
+                          "detect": detect, "keypoints": keypoints, "locate": locate, "fuse": fuse}
     if steps is not None:
         kw["steps"] = steps
     if batch_size is not None:
@@ -308,10 +309,11 @@ def _finish(model: Backbone, out, log: list[dict[str, Any]], elapsed: float, ds,
 # grounding
 
 def grounding_head(cfg: BackboneConfig, n_views: int) -> nn.Linear:
-    """The read-out: flattened image tokens [B, V * grid^2 * d] -> object positions [B, LABEL_DIM]."""
+    """The read-out: flattened image tokens [B, (V * tokens_per_view (+1 fused)) * d] -> object
+    positions [B, LABEL_DIM]."""
     from rsclviz.sim.annotated import LABEL_DIM
 
-    return nn.Linear(n_views * cfg.tokens_per_view() * cfg.d, LABEL_DIM)
+    return nn.Linear((n_views * cfg.tokens_per_view() + int(cfg.fuse)) * cfg.d, LABEL_DIM)
 
 
 def cell_targets(pixels: torch.Tensor, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -346,6 +348,13 @@ def detection_loss(logits: torch.Tensor, target: torch.Tensor, visible: torch.Te
     return (ce * visible).sum() / n.clamp(min=1)
 
 
+def cell_tokens(tok: torch.Tensor, v: int, cfg: BackboneConfig) -> torch.Tensor:
+    """Image tokens [B, N_img, d] (each view's, then a fused token) -> the views' cell tokens
+    [B, V, grid^2, d] (without keypoint or fused tokens)."""
+    per_view = tok[:, :v * cfg.tokens_per_view()].reshape(len(tok), v, cfg.tokens_per_view(), -1)
+    return per_view[:, :, :cfg.grid ** 2]
+
+
 def keypoint_maps(logits: torch.Tensor, b: int, v: int) -> torch.Tensor:
     """The first N_OBJECTS keypoints' score maps [B * V, K, h, w] -> [B, V, h * w, N_OBJECTS]
     (`detection_loss`'s layout: cells in row-major order, as `cell_targets` on an h x h grid)."""
@@ -370,10 +379,9 @@ def photometric_jitter(x: torch.Tensor, strength: float, g: torch.Generator) -> 
 
 
 def image_features(model: Backbone, x: torch.Tensor) -> torch.Tensor:
-    """Preprocessed views [B, V, 3, S, S] -> flattened image tokens [B, V * grid^2 * d] (no text, no
+    """Preprocessed views [B, V, 3, S, S] -> flattened image tokens [B, N_img * d] (no text, no
     position code: what the head reads)."""
-    b, v = x.shape[:2]
-    return model.encoder(x.flatten(0, 1)).reshape(b, -1)
+    return model.image_tokens(x)[0].flatten(1)
 
 
 def _dataset_scenes(ds) -> tuple[list[str], list[int]]:
@@ -432,12 +440,11 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
 
     def loss_fn() -> torch.Tensor:
         idx = g.choice(tr, cfg.batch_size)
-        tok, kp_logits = model.encoder.features(photometric_jitter(as_input(idx), cfg.jitter, gj).flatten(0, 1))
-        p = head(tok.reshape(len(idx), -1))                                          # tok [B*V, G(+1), d]
+        tok, kp_logits = model.image_tokens(photometric_jitter(as_input(idx), cfg.jitter, gj))
+        p = head(tok.flatten(1))                                                     # tok [B, N_img, d]
         loss = ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
         if scorer is not None:   # the cell tokens (a keypoint token, last, has no cell)
-            cell_tok = tok[:, :cfg.grid ** 2]
-            logits = scorer(cell_tok).reshape(len(idx), v, *cell_tok.shape[1:2], -1)     # [B, V, G, O]
+            logits = scorer(cell_tokens(tok, v, cfg))                                  # [B, V, G, O]
             loss = loss + cfg.detect * detection_loss(logits, cells[idx], seen[idx])
         if cfg.locate > 0:       # keypoint k's map against where object k is, on the map's own grid
             maps = keypoint_maps(kp_logits, len(idx), v)                                # [B, V, G', O]
@@ -454,11 +461,11 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
         vi = np.flatnonzero(val)
         model.eval()
         with torch.no_grad():
-            toks = torch.cat([model.encoder(as_input(vi[s:s + 256]).flatten(0, 1)).reshape(len(vi[s:s + 256]), v, -1, cfg.d)
-                              for s in range(0, len(vi), 256)])                          # [n, V, G, d]
-            pv = head(toks.reshape(len(vi), -1))
+            toks = torch.cat([model.image_tokens(as_input(vi[s:s + 256]))[0]
+                              for s in range(0, len(vi), 256)])                          # [n, N_img, d]
+            pv = head(toks.flatten(1))
             if cfg.locate > 0:       # the supervised keypoints' soft-argmax vs (u, v), in pixels
-                kp = torch.cat([spatial_soft_argmax(model.encoder.features(as_input(vi[s:s + 256]).flatten(0, 1))[1])
+                kp = torch.cat([spatial_soft_argmax(model.image_tokens(as_input(vi[s:s + 256]))[1])
                                 for s in range(0, len(vi), 256)]).reshape(len(vi), v, -1, 2)[:, :, :N_OBJECTS]
                 err = ((kp + 1) / 2 - torch.from_numpy(fr.pixels[vi][..., :2])).norm(dim=-1) * cfg.image_size
                 ok = seen[vi]
@@ -467,7 +474,7 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
             if scorer is not None:   # detection: mean cell centre under the scores vs (u, v), in pixels
                 centre = (torch.arange(cfg.grid, dtype=torch.float32) + 0.5) / cfg.grid
                 cu, cv = centre.repeat(cfg.grid), centre.repeat_interleave(cfg.grid)   # token order
-                prob = scorer(toks[:, :, :cfg.grid ** 2]).transpose(-1, -2).softmax(-1)  # [n, V, O, G]
+                prob = scorer(cell_tokens(toks, v, cfg)).transpose(-1, -2).softmax(-1)     # [n, V, O, G]
                 guess = torch.stack([prob @ cu, prob @ cv], -1)
                 truth = torch.from_numpy(fr.pixels[vi][..., :2])
                 err = (guess - truth).norm(dim=-1) * cfg.image_size
