@@ -252,7 +252,15 @@ def test_grounding_with_located_keypoints_reports_their_pixel_error(tmp_path):
     from rsclviz.model.backbone import load_backbone
     from rsclviz.train.pretrain import HEAD, image_features, load_head
 
+    assert all("fused_cm" in e for e in s["heldout_error"].values())
     bb = load_backbone(tmp_path / "bb")
+    # regression: the fusion MLP was left out of the optimizer (it stayed at its initialisation)
+    one = pretrain_backbone(data, tmp_path / "bb1", size="tiny", steps=1, batch_size=8, scenes=6,
+                            objective="grounding", workers=1, progress=False, keypoints=4, locate=1.0,
+                            fuse=True, detect=1.0)
+    assert one["steps"] == 1
+    w1 = load_backbone(tmp_path / "bb1").fuse[0].weight
+    assert not torch.allclose(bb.fuse[0].weight, w1)
     head, mean, scale = load_head(tmp_path / "bb" / HEAD)     # the head reads the fused token too
     x = torch.zeros(2, len(bb.cameras), 3, bb.cfg.image_size, bb.cfg.image_size)
     assert head(image_features(bb, x)).shape == (2, LABEL_DIM)

@@ -435,6 +435,7 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
     cells = cells.float()
     seen &= torch.from_numpy(fr.mask[:, [sl.start for sl in label_slices().values()]] > 0)[:, None, :]
     scorer = nn.Linear(cfg.d, cells.shape[2]) if cfg.detect > 0 else None
+    fused_head = nn.Linear(cfg.d, target.shape[1]) if cfg.fuse else None
 
     pixels = torch.from_numpy(fr.pixels).double()
 
@@ -443,6 +444,9 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
         tok, kp_logits = model.image_tokens(photometric_jitter(as_input(idx), cfg.jitter, gj))
         p = head(tok.flatten(1))                                                     # tok [B, N_img, d]
         loss = ((p - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
+        if fused_head is not None:   # the fused token alone must say where the objects are
+            pf = fused_head(tok[:, -1])
+            loss = loss + ((pf - target[idx]) ** 2 * m[idx]).sum() / m[idx].sum()
         if scorer is not None:   # the cell tokens (a keypoint token, last, has no cell)
             logits = scorer(cell_tokens(tok, v, cfg))                                  # [B, V, G, O]
             loss = loss + cfg.detect * detection_loss(logits, cells[idx], seen[idx])
@@ -452,9 +456,11 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
             loss = loss + cfg.locate * detection_loss(maps, fine.float(), seen[idx])
         return loss
 
-    params = list(model.encoder.parameters()) + list(head.parameters())
-    if scorer is not None:
-        params += list(scorer.parameters())
+    # the encoder and the fusion MLP (the frozen word embedding has no gradient), the heads
+    params = [q for q in model.parameters() if q.requires_grad] + list(head.parameters())
+    for extra in (scorer, fused_head):
+        if extra is not None:
+            params += list(extra.parameters())
     log, elapsed = _optimize(params, cfg, loss_fn, "pretrain-backbone (grounding)", progress)
     errors, detection, keypoint_px = {}, {}, {}
     if val.any():  # the head on held-out scenes: RMSE per object (cm), and predicting the mean
@@ -464,6 +470,7 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
             toks = torch.cat([model.image_tokens(as_input(vi[s:s + 256]))[0]
                               for s in range(0, len(vi), 256)])                          # [n, N_img, d]
             pv = head(toks.flatten(1))
+            pf = fused_head(toks[:, -1]) * LABEL_SCALE + mu if fused_head is not None else None
             if cfg.locate > 0:       # the supervised keypoints' soft-argmax vs (u, v), in pixels
                 kp = torch.cat([spatial_soft_argmax(model.image_tokens(as_input(vi[s:s + 256]))[1])
                                 for s in range(0, len(vi), 256)]).reshape(len(vi), v, -1, 2)[:, :, :N_OBJECTS]
@@ -488,7 +495,8 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
             if rows.any():
                 yy = y[vi][rows][:, sl]
                 rms = lambda e: round(100 * float(e.pow(2).sum(1).mean().sqrt()), 2)  # noqa: E731
-                errors[name] = {"head_cm": rms(pv[rows][:, sl] - yy), "mean_cm": rms(yy - mu[sl])}
+                errors[name] = {"head_cm": rms(pv[rows][:, sl] - yy), "mean_cm": rms(yy - mu[sl]),
+                                **({"fused_cm": rms(pf[rows][:, sl] - yy)} if pf is not None else {})}
     summary = _finish(model, out, log, elapsed, ds,
                       {"scenes": cfg.scenes, "frames": int(n), "tasks": tasks, "families": fams,
                        "render_s": round(t_render, 1), "heldout_scenes": int(len(np.unique(fr.episode[val]))),
