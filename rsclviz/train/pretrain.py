@@ -431,13 +431,12 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
 
     # the detection term: one score per image token and object (a linear layer shared by every
     # cell and view), trained towards where the object is in that view
-    cells, seen = cell_targets(torch.from_numpy(fr.pixels).double(), cfg.grid)
+    pixels = torch.from_numpy(fr.pixels).double()
+    cells, seen = cell_targets(pixels, cfg.grid)
     cells = cells.float()
     seen &= torch.from_numpy(fr.mask[:, [sl.start for sl in label_slices().values()]] > 0)[:, None, :]
     scorer = nn.Linear(cfg.d, cells.shape[2]) if cfg.detect > 0 else None
     fused_head = nn.Linear(cfg.d, target.shape[1]) if cfg.fuse else None
-
-    pixels = torch.from_numpy(fr.pixels).double()
 
     def loss_fn() -> torch.Tensor:
         idx = g.choice(tr, cfg.batch_size)
@@ -467,13 +466,15 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
         vi = np.flatnonzero(val)
         model.eval()
         with torch.no_grad():
-            toks = torch.cat([model.image_tokens(as_input(vi[s:s + 256]))[0]
-                              for s in range(0, len(vi), 256)])                          # [n, N_img, d]
+            # one pass: each chunk's tokens and, located, its first N_OBJECTS keypoints (the maps
+            # themselves are not kept: [n * V, K, h, w] would be large)
+            enc = [(t, spatial_soft_argmax(lg[:, :N_OBJECTS]) if cfg.locate > 0 else None)
+                   for t, lg in (model.image_tokens(as_input(vi[s:s + 256])) for s in range(0, len(vi), 256))]
+            toks = torch.cat([t for t, _ in enc])                                        # [n, N_img, d]
             pv = head(toks.flatten(1))
             pf = fused_head(toks[:, -1]) * LABEL_SCALE + mu if fused_head is not None else None
             if cfg.locate > 0:       # the supervised keypoints' soft-argmax vs (u, v), in pixels
-                kp = torch.cat([spatial_soft_argmax(model.image_tokens(as_input(vi[s:s + 256]))[1])
-                                for s in range(0, len(vi), 256)]).reshape(len(vi), v, -1, 2)[:, :, :N_OBJECTS]
+                kp = torch.cat([k for _, k in enc]).reshape(len(vi), v, N_OBJECTS, 2)
                 err = ((kp + 1) / 2 - torch.from_numpy(fr.pixels[vi][..., :2])).norm(dim=-1) * cfg.image_size
                 ok = seen[vi]
                 keypoint_px = {name: round(float(err[..., k][ok[..., k]].mean()), 2)
