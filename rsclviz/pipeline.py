@@ -44,6 +44,10 @@ from rsclviz.viz.viewer import save_recording
 from rsclviz.viz.viewer_data import prepare
 
 PRESETS = ("quick", "paper")
+# The backbone's pre-training options a `--backbone-config` TOML may set (pretrain_backbone's
+# keyword arguments; objective and positives have their own options, cameras come from the data).
+BACKBONE_SETTINGS = ("steps", "batch_size", "seed", "scenes", "coords", "jitter", "detect",
+                     "keypoints", "locate", "fuse")
 # The models a seed trains, by RS-CL reduction: kind (run and bundle names), report row, the
 # TrainConfig fields the pipeline sets. "mean" averages L_RS-CL over the anchors (the trainer's
 # default), "sum" sums it as the paper's equation is written (batch_size times stronger).
@@ -64,6 +68,7 @@ class PipelineConfig:
     backbone_objective: str = "simclr"   # "simclr" or "grounding" (rsclviz.train.pretrain)
     backbone_positives: str = "frame"    # simclr's pairs: "frame" or "episode" (BackboneConfig.positives)
     train_settings: tuple[tuple[str, Any], ...] = ()  # TrainConfig fields for every model (seed, rscl: the pipeline's)
+    backbone_settings: tuple[tuple[str, Any], ...] = ()  # pre-training options (BACKBONE_SETTINGS)
     stride: int | None = None        # extraction stride (default: 4 for quick, 16 for paper)
     episodes: int | None = None      # generator override (default: the preset's)
     tasks: str | None = None
@@ -88,6 +93,11 @@ class PipelineConfig:
                                    f"{'is' if len(fixed) == 1 else 'are'} set by the pipeline"
                                    + (" (choose it with `rscl_reductions`)" if "rscl_reduction" in fixed else ""))
             TrainConfig.for_size(self.size, **dict(self.train_settings))  # checked before any work
+        unknown = sorted({k for k, _ in self.backbone_settings} - set(BACKBONE_SETTINGS))
+        if unknown:
+            raise RsclvizError(f"backbone_settings: unknown {', '.join(unknown)} (expected some of "
+                               f"{', '.join(BACKBONE_SETTINGS)}; objective and positives have their own options)")
+        self.backbone_config()  # types and ranges, before any work
         if not self.seeds:
             raise RsclvizError("seeds: give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
@@ -118,10 +128,17 @@ class PipelineConfig:
             TrainConfig.for_size(self.size, **{**dict(self.train_settings), "seed": seed,
                                                **({"steps": self.steps} if self.steps else {})})
 
+    def backbone_kwargs(self) -> dict[str, Any]:
+        """pretrain_backbone's options: the backbone settings, `pretrain_steps` over their steps."""
+        kw = {**dict(self.backbone_settings), "objective": self.backbone_objective,
+              "positives": self.backbone_positives}
+        if self.pretrain_steps:
+            kw["steps"] = self.pretrain_steps
+        return kw
+
     def backbone_config(self) -> BackboneConfig:
         """The backbone's pre-training settings (validated)."""
-        return BackboneConfig.for_size(self.size, objective=self.backbone_objective, positives=self.backbone_positives,
-                                       **({"steps": self.pretrain_steps} if self.pretrain_steps else {}))
+        return BackboneConfig.for_size(self.size, **self.backbone_kwargs())
 
     def generate_args(self):
         return make_args(preset=None if self.episodes else self.preset, episodes=self.episodes,
@@ -246,9 +263,8 @@ def _backbone_stage(job: _Job, data: Path, gen_inputs: dict) -> tuple[Path, dict
     def stage_backbone():
         if backbone.exists():
             shutil.rmtree(backbone)
-        return pretrain_backbone(data, backbone, size=cfg.size, steps=cfg.pretrain_steps,
-                                 progress=job.progress, objective=cfg.backbone_objective,
-                                 workers=job.workers, positives=cfg.backbone_positives)
+        return pretrain_backbone(data, backbone, size=cfg.size, progress=job.progress,
+                                 workers=job.workers, **cfg.backbone_kwargs())
 
     job.stages.run("backbone", bb_inputs, [backbone], stage_backbone)
     return backbone, bb_inputs

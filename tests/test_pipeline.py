@@ -164,6 +164,37 @@ def test_train_settings_and_backbone_objective_are_checked_before_any_work(tmp_p
     assert not (tmp_path / "p").exists()
 
 
+def test_backbone_settings_reach_pretraining_and_are_checked_before_any_work(tmp_path, monkeypatch):
+    from rsclviz import pipeline as pl
+    from rsclviz.errors import RsclvizError
+
+    cfg = pl.PipelineConfig(backbone_objective="grounding", pretrain_steps=7,
+                            backbone_settings=(("keypoints", 4), ("locate", 1.0), ("fuse", True), ("steps", 3)))
+    bb = cfg.backbone_config()
+    assert (bb.keypoints, bb.locate, bb.fuse, bb.steps, bb.objective) == (4, 1.0, True, 7, "grounding")
+    # the stage hands exactly these options to pretrain_backbone, and its stamp depends on them
+    seen = {}
+    monkeypatch.setattr(pl, "pretrain_backbone", lambda data, out, **kw: seen.update(kw) or {})
+    job = pl._Job(tmp_path, cfg, pl.Stages(tmp_path, lambda m: None), 1, False, lambda m: None)
+    _, inputs = pl._backbone_stage(job, tmp_path / "data", {"g": 1})
+    assert {k: seen[k] for k in ("keypoints", "locate", "fuse", "steps", "objective")} == \
+        {"keypoints": 4, "locate": 1.0, "fuse": True, "steps": 7, "objective": "grounding"}
+    plain = pl._backbone_stage(pl._Job(tmp_path / "b", pl.PipelineConfig(backbone_objective="grounding"),
+                                       pl.Stages(tmp_path / "b", lambda m: None), 1, False, lambda m: None),
+                               tmp_path / "data", {"g": 1})[1]
+    assert inputs != plain
+    with pytest.raises(RsclvizError, match="backbone_settings: unknown objective, size"):
+        pl.PipelineConfig(backbone_settings=(("objective", "simclr"), ("size", "tiny")))
+    with pytest.raises(RsclvizError, match="locate > 0 trains one keypoint per task object"):
+        pl.PipelineConfig(backbone_objective="grounding", backbone_settings=(("locate", 1.0),))
+    toml = tmp_path / "bb.toml"
+    toml.write_text("keypoints = -1\n")
+    r = subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(tmp_path / "p"),
+                        "--backbone-config", str(toml)], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "keypoints" in r.stderr, r.stderr
+    assert not (tmp_path / "p").exists()
+
+
 def test_success_over_seeds_is_the_pooled_count_with_its_own_interval():
     from rsclviz.evaluate import wilson
     from rsclviz.pipeline import pooled_success

@@ -22,6 +22,8 @@ def pipeline(
     backbone_objective: Annotated[str, typer.Option(help="backbone pre-training: simclr or grounding")] = "simclr",
     backbone_positives: Annotated[str, typer.Option(help="simclr's positive pairs: frame or episode")] = "frame",
     train_config: Annotated[Optional[Path], typer.Option(help="flat TOML of TrainConfig fields for every model")] = None,
+    backbone_config: Annotated[Optional[Path], typer.Option(
+        help="flat TOML of backbone pre-training options (steps, scenes, keypoints, locate, fuse, ...)")] = None,
     stride: Annotated[Optional[int], typer.Option(help="extraction stride (default 4 quick, 16 paper)")] = None,
     episodes: Annotated[Optional[int], typer.Option(help="override the preset's episode count")] = None,
     tasks: Annotated[Optional[str], typer.Option(help="override the preset's tasks")] = None,
@@ -45,12 +47,11 @@ def pipeline(
     except ValueError:
         raise RsclvizError(f"--seeds: expected integers like 0,1,2, got {seeds!r}") from None
     methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
-    settings: tuple = ()
-    if train_config is not None:
-        from rsclviz.model.config import read_toml
+    from rsclviz.model.config import read_toml
 
-        settings = tuple(sorted(read_toml(train_config).items()))
-    cfg = PipelineConfig(train_settings=settings, preset=preset, seeds=seed_list, size=size, steps=steps,
+    settings = tuple(sorted(read_toml(train_config).items())) if train_config is not None else ()
+    bb_settings = tuple(sorted(read_toml(backbone_config).items())) if backbone_config is not None else ()
+    cfg = PipelineConfig(train_settings=settings, backbone_settings=bb_settings, preset=preset, seeds=seed_list, size=size, steps=steps,
                          pretrain_steps=pretrain_steps, backbone_objective=backbone_objective,
                          backbone_positives=backbone_positives, stride=stride, episodes=episodes,
                          tasks=tasks, image_size=image_size, expert=expert, projections=methods,
