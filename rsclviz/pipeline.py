@@ -18,6 +18,8 @@ import hashlib
 import json
 import os
 import shutil
+from concurrent.futures import as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -36,12 +38,13 @@ from rsclviz.report import Protocol, build_report, bundle_phases, write_report
 from rsclviz.sim.generate import generate
 from rsclviz.sim.plan import make_args
 from rsclviz.train.pretrain import pretrain_backbone
-from rsclviz.train.trainer import train
+from rsclviz.train.trainer import build_cache, train
 from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_choice, check_int
 from rsclviz.viz import require_rerun
 from rsclviz.viz.figures import report_figures
 from rsclviz.viz.viewer import save_recording
 from rsclviz.viz.viewer_data import prepare
+from rsclviz.workers import spawn_pool
 
 PRESETS = ("quick", "paper")
 # The backbone's pre-training options a `--backbone-config` TOML may set (pretrain_backbone's
@@ -185,10 +188,16 @@ class Stages:
     def mark(self, name: str, inputs: Any, extra: dict | None = None) -> None:
         write_json(self._path(name), {"inputs": _digest(inputs), **(extra or {})})
 
-    def run(self, name: str, inputs: Any, outputs: list[Path], fn: Callable[[], Any]) -> bool:
-        """Run `fn` unless the stage is done; returns True when it ran."""
+    def skip(self, name: str, inputs: Any, outputs: list[Path]) -> bool:
+        """True (and logged) when the stage is done."""
         if self.done(name, inputs, outputs):
             self.log(f"[skip] {name}: outputs match their inputs")
+            return True
+        return False
+
+    def run(self, name: str, inputs: Any, outputs: list[Path], fn: Callable[[], Any]) -> bool:
+        """Run `fn` unless the stage is done; returns True when it ran."""
+        if self.skip(name, inputs, outputs):
             return False
         self.log(f"[run]  {name}")
         extra = fn()
@@ -197,14 +206,17 @@ class Stages:
 
 
 def run_pipeline(out: str | os.PathLike, cfg: PipelineConfig, workers: int = 2,
-                 progress: bool = True, log: Callable[[str], None] = print) -> dict:
-    """Run (or resume) the pipeline into `out`; returns the final report dict."""
+                 progress: bool = True, log: Callable[[str], None] = print, train_jobs: int = 1) -> dict:
+    """Run (or resume) the pipeline into `out`; returns the final report dict. `train_jobs`
+    models train at once, one process each (the trainer uses one thread: one core per model);
+    the weights are the same as when they train one after another."""
     out = Path(out)
     cfg.check()
     check_int("workers", workers, 1, MAX_WORKERS)
+    check_int("train_jobs", train_jobs, 1, MAX_WORKERS)
     check_output_dir(out)
     out.mkdir(parents=True, exist_ok=True)
-    job = _Job(out, cfg, Stages(out, log), workers, progress, log)
+    job = _Job(out, cfg, Stages(out, log), workers, progress, log, train_jobs)
     write_json(out / "pipeline.json", {"config": asdict(cfg)})
 
     data, gen_args = _data_stage(job)                                    # 1. data
@@ -236,6 +248,7 @@ class _Job:
     workers: int
     progress: bool
     log: Callable[[str], None]
+    train_jobs: int = 1
 
 
 def _data_stage(job: _Job):
@@ -271,9 +284,11 @@ def _backbone_stage(job: _Job, data: Path, gen_inputs: dict) -> tuple[Path, dict
 
 
 def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> dict[tuple[str, int], Path]:
-    """OUT/runs/<kind>-seed<s>: an action-only model and one RS-CL model per reduction per seed."""
+    """OUT/runs/<kind>-seed<s>: an action-only model and one RS-CL model per reduction per seed,
+    `job.train_jobs` at a time."""
     cfg, out = job.cfg, job.out
     runs: dict[tuple[str, int], Path] = {}
+    todo = []   # (stage name, inputs, run directory, TrainConfig) of the models still to train
     for seed in cfg.seeds:
         for kind, _, fields in cfg.models():
             run = out / "runs" / f"{kind}-seed{seed}"
@@ -282,16 +297,43 @@ def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> 
                 overrides["steps"] = cfg.steps
             tcfg = TrainConfig.for_size(cfg.size, **overrides)
             t_inputs = {"backbone": bb_inputs, "config": tcfg.to_json()}
-
-            def stage_train(run=run, tcfg=tcfg):
-                # a killed run resumes from its last checkpoint (same final weights)
-                s = train(data, backbone, run, tcfg, resume=run.exists(),
-                          cache_dir=out / "cache", progress=job.progress)
-                return {"summary": {k: v for k, v in s.items() if isinstance(v, (int, float, str))}}
-
-            job.stages.run(f"train-{kind}-seed{seed}", t_inputs, [run / "model.safetensors"], stage_train)
             runs[(kind, seed)] = run
+            name = f"train-{kind}-seed{seed}"
+            if not job.stages.skip(name, t_inputs, [run / "model.safetensors"]):
+                todo.append((name, t_inputs, run, tcfg))
+    if job.train_jobs == 1 or len(todo) == 1:
+        for name, t_inputs, run, tcfg in todo:
+            job.log(f"[run]  {name}")
+            job.stages.mark(name, t_inputs, _train_model(data, backbone, run, tcfg, out / "cache", job.progress))
+    elif todo:
+        # the tokens are encoded once, here, with the trainer's threads; the workers open them
+        build_cache(data, backbone, out / "cache", threads=todo[0][3].threads, progress=job.progress)
+        with spawn_pool(min(job.train_jobs, len(todo))) as pool:
+            futures = {}
+            for name, t_inputs, run, tcfg in todo:
+                job.log(f"[run]  {name} (in a worker process)")
+                futures[pool.submit(_train_model, data, backbone, run, tcfg, out / "cache", False)] = (name, t_inputs)
+            try:
+                for fut in as_completed(futures):
+                    name, t_inputs = futures[fut]
+                    job.stages.mark(name, t_inputs, fut.result())
+                    job.log(f"[done] {name}")
+            except BrokenProcessPool:
+                raise RsclvizError("a training worker process died (out of memory?); rerun to resume "
+                                   "(finished models are kept, the others resume from their checkpoints)") from None
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
     return runs
+
+
+def _train_model(data: Path, backbone: Path, run: Path, tcfg: TrainConfig, cache_dir: Path,
+                 progress: bool) -> dict:
+    """One training stage's work (top level, so that a worker process can run it): a killed run
+    resumes from its last checkpoint (same final weights)."""
+    s = train(data, backbone, run, tcfg, resume=run.exists(), cache_dir=cache_dir, progress=progress)
+    return {"summary": {k: v for k, v in s.items() if isinstance(v, (int, float, str))}}
 
 
 def _extraction_stages(job: _Job, ds, runs: dict, gen_inputs: dict) -> tuple[dict[int, list[tuple[str, Path]]], Path]:

@@ -17,8 +17,8 @@ TINY = ["--size", "tiny", "--episodes", "8", "--tasks", "reach,open_door", "--im
         "--steps", "6", "--pretrain-steps", "3", "--projections", "pca", "--evaluate", "1"]
 
 
-def run_cli(out: Path, env: dict, timeout: int = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *TINY],
+def run_cli(out: Path, env: dict, timeout: int = 300, extra: tuple = ()) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *TINY, *extra],
                           capture_output=True, text=True, env=env, timeout=timeout)
 
 
@@ -31,9 +31,12 @@ def env(tmp_path):
 
 
 def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
+    # the reference trains its two models at once in worker processes; the killed-and-resumed
+    # run below trains them one after another: the reports must be equal
     ref = tmp_path / "ref"
-    done = run_cli(ref, env)
+    done = run_cli(ref, env, extra=["--train-jobs", "2"])
     assert done.returncode == 0, done.stderr[-2000:]
+    assert "[run]  train-rscl-seed0 (in a worker process)" in done.stderr and "[done] train-rscl-seed0" in done.stderr
     rep = json.loads((ref / "report.json").read_text())
     names = [r["name"] for r in rep["representations"]]
     assert names == ["pre-trained backbone", "action prediction only", "RS-CL",

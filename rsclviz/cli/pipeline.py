@@ -33,6 +33,9 @@ def pipeline(
              "observation)")] = "scripted",
     projections: Annotated[str, typer.Option(help="trajectory figures: tsne,umap,pca or none")] = "tsne,umap",
     workers: Annotated[int, typer.Option(help="generator and evaluation worker processes")] = 2,
+    train_jobs: Annotated[int, typer.Option(
+        help="models trained at once, one process and one core each (same weights as one after "
+             "another)")] = 1,
     evaluate: Annotated[int, typer.Option(help="closed-loop episodes per task and model (0: skip)")] = 0,
     rscl_reductions: Annotated[str, typer.Option(
         help="RS-CL models per seed, by loss reduction over anchors: mean (default), sum (the "
@@ -57,6 +60,7 @@ def pipeline(
                          tasks=tasks, image_size=image_size, expert=expert, projections=methods,
                          eval_episodes=evaluate,
                          rscl_reductions=tuple(r.strip() for r in rscl_reductions.split(",") if r.strip()))
-    report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True))
+    report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True),
+                          train_jobs=train_jobs)
     typer.echo(render_markdown(report))
     typer.echo(f"wrote {out / 'report.md'}")

@@ -20,9 +20,6 @@ pick-place target xy | door handle xyz (it swings with the door).
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
-from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -33,13 +30,13 @@ from rsclviz.errors import RsclvizError
 from rsclviz.sim import arm
 from rsclviz.sim.arm import TABLE_Z
 from rsclviz.sim.env import layout_rng
-from rsclviz.sim.generate import _init_worker, _worker_env
 from rsclviz.sim.model import CAMERAS
 from rsclviz.sim.rollout import simulate
 from rsclviz.sim.scene_view import SceneView
 from rsclviz.sim.scenes import N_FAMILIES
 from rsclviz.sim.tasks import get_task
 from rsclviz.sim.tasks.open_door import handle_pose
+from rsclviz.workers import spawn_pool
 
 # (name, task, coordinates): slices of the label vector in this order
 LABELS: tuple[tuple[str, str, int], ...] = (("target", "reach", 3), ("cube", "pick_place", 3),
@@ -205,8 +202,7 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
         parts = [r for j in jobs for r in _render_scenes(j)]
     else:
         try:
-            with _worker_env(), ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                                                    initializer=_init_worker, initargs=(os.getpid(),)) as pool:
+            with spawn_pool(min(workers, len(jobs))) as pool:
                 parts = [r for rs in pool.map(_render_scenes, jobs) for r in rs]
         except BrokenProcessPool:
             raise RsclvizError("a render worker process died (out of memory, or a script without an "

@@ -1,7 +1,7 @@
 """`generate`: the episodes of a plan, made by a pool of worker processes, assembled into a
 LeRobot v3.0 dataset.
 
-- Workers are spawned (not forked) and each creates its own GL context on its first episode.
+- Workers are spawned (`rsclviz.workers`) and each creates its own GL context on its first episode.
   Each worker writes its finished episode straight to the staging folder (`rsclviz.sim.staging`)
   and reports back only a few numbers, so the parent never holds images.
 - Resumable: a killed run restarted with the same arguments makes only the missing episodes;
@@ -12,12 +12,9 @@ LeRobot v3.0 dataset.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
-import signal
-import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -36,12 +33,7 @@ from rsclviz.sim.rollout import (FEATURE_DOCS, FEATURE_NAMES, FPS, ROBOT_TYPE, E
 from rsclviz.sim.scenes import FAMILIES
 from rsclviz.sim.tasks import TASKS
 from rsclviz.validate import MAX_WORKERS, check_int
-
-# Environment of the spawned workers: one rasteriser thread each (images are tiny; several
-# workers share the cores), EGL when there is no display.
-WORKER_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-              "MKL_NUM_THREADS": "1"}
-
+from rsclviz.workers import spawn_pool
 
 @dataclass
 class GenerateResult:
@@ -150,8 +142,7 @@ def _run(todo: list, stage: Path, *, workers: int, progress: bool, total: int, a
             for job in jobs:
                 advance(*work(job))
             return
-        with _worker_env(), ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                                                initializer=_init_worker, initargs=(os.getpid(),)) as pool:
+        with spawn_pool(min(workers, len(jobs))) as pool:
             futures = [pool.submit(work, job) for job in jobs]
             try:
                 for fut in as_completed(futures):
@@ -163,19 +154,6 @@ def _run(todo: list, stage: Path, *, workers: int, progress: bool, total: int, a
                 for fut in futures:
                     fut.cancel()
                 raise
-
-
-def _init_worker(parent_pid: int) -> None:
-    """In each worker: leave Ctrl-C to the parent, and exit if the parent is killed (otherwise
-    an orphaned worker would wait for jobs forever)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
 
 
 def work(job: tuple[EpisodeSpec | ReplaySpec, str]) -> tuple[int, bool]:
@@ -198,25 +176,6 @@ def _open_source(path: str) -> Any:
     if path not in _SOURCES:
         _SOURCES[path] = open_dataset(path)
     return _SOURCES[path]
-
-
-@contextmanager
-def _worker_env() -> Iterator[None]:
-    """Set WORKER_ENV (and MUJOCO_GL) for the processes spawned inside the block."""
-    env = dict(WORKER_ENV)
-    if not os.environ.get("DISPLAY"):
-        env["MUJOCO_GL"] = "egl"
-    old = {k: os.environ.get(k) for k in env}
-    for k, v in env.items():
-        os.environ.setdefault(k, v)  # an explicit user setting wins
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 @contextmanager

@@ -190,14 +190,38 @@ def _run_config(out: Path, cfg: TrainConfig, resume: bool,
     return cfg, ck_dir
 
 
-def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool, dist: DistInfo,
-                   progress: bool) -> tuple[Any, Any, TrainData, dict]:
-    """(dataset, frozen backbone, training data, cache info): the backbone's tokens come from the
-    feature cache (built by rank 0, opened by the others) or, without it, from the backbone."""
+def build_cache(data: str | os.PathLike, backbone: str | os.PathLike, cache_dir: str | os.PathLike,
+                threads: int = 1, progress: bool = True) -> str:
+    """Build (or check) the feature cache that `train(data, backbone, ..., cache_dir=cache_dir)`
+    reads, with `threads` torch threads and denormals flushed as in `train` (so the tokens are the
+    ones it would compute); returns the cache's status. Lets several training processes started
+    afterwards open one cache instead of each encoding the dataset."""
+    check_output_dir(cache_dir)
+    ds, bb = _dataset_and_backbone(data, backbone)
+    n = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+    try:
+        return FeatureCache.open_or_build(ds, bb, Path(cache_dir), progress=progress).status
+    finally:
+        torch.set_flush_denormal(False)
+        torch.set_num_threads(n)
+
+
+def _dataset_and_backbone(data, backbone):
+    """The dataset and the frozen backbone, its view order set from the dataset's cameras."""
     ds = open_dataset(data)
     bb = load_backbone(backbone)
     if not bb.cameras:
         bb.set_cameras(ds.cameras)
+    return ds, bb
+
+
+def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool, dist: DistInfo,
+                   progress: bool) -> tuple[Any, Any, TrainData, dict]:
+    """(dataset, frozen backbone, training data, cache info): the backbone's tokens come from the
+    feature cache (built by rank 0, opened by the others) or, without it, from the backbone."""
+    ds, bb = _dataset_and_backbone(data, backbone)
     if bb.d % cfg.adapter_heads:
         raise RsclvizError(f"config: the backbone width {bb.d} is not divisible by adapter_heads "
                            f"{cfg.adapter_heads}")
