@@ -32,11 +32,12 @@ from rsclviz.errors import RsclvizError
 from rsclviz.evaluate import BATCH, EVAL_PROTOCOL, evaluate, summarize, wilson, write_eval
 from rsclviz.extract import checkpoint_bundle, reference_bundle
 from rsclviz.io import check_output_dir, file_sha256, write_json
-from rsclviz.model.backbone import POSITIVES, BackboneConfig
+from rsclviz.model.backbone import POSITIVES, BackboneConfig, load_backbone
 from rsclviz.model.config import SIZES, TrainConfig
 from rsclviz.report import Protocol, build_report, bundle_phases, write_report
 from rsclviz.sim.generate import generate
 from rsclviz.sim.plan import make_args
+from rsclviz.train.checkpoint import CONFIG, latest_checkpoint, read_config
 from rsclviz.train.pretrain import pretrain_backbone
 from rsclviz.train.trainer import build_cache, train
 from rsclviz.validate import MAX_SEED, MAX_WORKERS, check_choice, check_int
@@ -89,6 +90,7 @@ class PipelineConfig:
         if self.backbone_objective not in ("simclr", "grounding"):
             raise RsclvizError(f"backbone_objective must be simclr or grounding, got {self.backbone_objective!r}")
         check_choice("backbone_positives", self.backbone_positives, POSITIVES)
+        check_choice("size", self.size, SIZES)
         if self.train_settings:
             fixed = {"seed", "rscl", "rscl_reduction"} & {k for k, _ in self.train_settings}
             if fixed:
@@ -96,22 +98,21 @@ class PipelineConfig:
                                    f"{'is' if len(fixed) == 1 else 'are'} set by the pipeline"
                                    + (" (choose it with `rscl_reductions`)" if "rscl_reduction" in fixed else ""))
             TrainConfig.for_size(self.size, **dict(self.train_settings))  # checked before any work
-        unknown = sorted({k for k, _ in self.backbone_settings} - set(BACKBONE_SETTINGS))
-        if unknown:
-            raise RsclvizError(f"backbone_settings: unknown {', '.join(unknown)} (expected some of "
-                               f"{', '.join(BACKBONE_SETTINGS)}; objective and positives have their own options)")
-        self.backbone_config()  # types and ranges, before any work
         if not self.seeds:
             raise RsclvizError("seeds: give at least one seed")
         if len(set(self.seeds)) != len(self.seeds):
             raise RsclvizError(f"seeds: duplicate seeds in {list(self.seeds)}")
-        check_choice("size", self.size, SIZES)
         for s in self.seeds:
             check_int("seeds", s, 0, MAX_SEED)
         for name, hi in (("steps", 10_000_000), ("pretrain_steps", 10_000_000), ("stride", None),
                          ("episodes", None)):
             if getattr(self, name) is not None:
                 check_int(name, getattr(self, name), 1, hi)
+        unknown = sorted({k for k, _ in self.backbone_settings} - set(BACKBONE_SETTINGS))
+        if unknown:
+            raise RsclvizError(f"backbone_settings: unknown {', '.join(unknown)} (expected some of "
+                               f"{', '.join(BACKBONE_SETTINGS)}; objective and positives have their own options)")
+        self.backbone_config()  # types and ranges, before any work
         check_int("n_perm", self.n_perm, 1)
         if not self.rscl_reductions or len(set(self.rscl_reductions)) != len(self.rscl_reductions):
             raise RsclvizError(f"rscl_reductions: give each of {', '.join(RSCL_MODELS)} at most once, "
@@ -306,14 +307,17 @@ def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> 
             job.log(f"[run]  {name}")
             job.stages.mark(name, t_inputs, _train_model(data, backbone, run, tcfg, out / "cache", job.progress))
     elif todo:
-        # the tokens are encoded once, here, with the trainer's threads; the workers open them
+        # the tokens are encoded once, here, with the trainer's threads; the workers open them.
+        # OUT/runs exists first: a fresh run that fails removes what it made, from the first
+        # directory it created on, which must not be a folder its siblings share
         build_cache(data, backbone, out / "cache", threads=todo[0][3].threads, progress=job.progress)
+        (out / "runs").mkdir(parents=True, exist_ok=True)
         with spawn_pool(min(job.train_jobs, len(todo))) as pool:
             futures = {}
-            for name, t_inputs, run, tcfg in todo:
-                job.log(f"[run]  {name} (in a worker process)")
-                futures[pool.submit(_train_model, data, backbone, run, tcfg, out / "cache", False)] = (name, t_inputs)
             try:
+                for name, t_inputs, run, tcfg in todo:
+                    job.log(f"[run]  {name} (in a worker process)")
+                    futures[pool.submit(_train_model, data, backbone, run, tcfg, out / "cache", False)] = (name, t_inputs)
                 for fut in as_completed(futures):
                     name, t_inputs = futures[fut]
                     job.stages.mark(name, t_inputs, fut.result())
@@ -321,19 +325,44 @@ def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> 
             except BrokenProcessPool:
                 raise RsclvizError("a training worker process died (out of memory?); rerun to resume "
                                    "(finished models are kept, the others resume from their checkpoints)") from None
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
     return runs
 
 
 def _train_model(data: Path, backbone: Path, run: Path, tcfg: TrainConfig, cache_dir: Path,
                  progress: bool) -> dict:
-    """One training stage's work (top level, so that a worker process can run it): a killed run
-    resumes from its last checkpoint (same final weights)."""
-    s = train(data, backbone, run, tcfg, resume=run.exists(), cache_dir=cache_dir, progress=progress)
+    """One training stage's work (top level, so that a worker process can run it). What an
+    interrupted stage left resumes from its last checkpoint (same final weights); a run that
+    finished before its stage was stamped is kept as it is; a run made from other inputs (its
+    config or backbone differs: the stage's inputs changed) is removed and trained afresh."""
+    if run.exists() and _made_from_other_inputs(run, tcfg, backbone):
+        shutil.rmtree(run)
+    s = _finished_summary(run, tcfg)
+    if s is None:
+        s = train(data, backbone, run, tcfg, resume=run.exists(), cache_dir=cache_dir, progress=progress)
     return {"summary": {k: v for k, v in s.items() if isinstance(v, (int, float, str))}}
+
+
+def _made_from_other_inputs(run: Path, tcfg: TrainConfig, backbone: Path) -> bool:
+    """True when RUN's last checkpoint holds another config than `tcfg`, was trained on another
+    backbone, or cannot be read (a run without a checkpoint yet starts afresh anyway)."""
+    try:
+        ck = latest_checkpoint(run)
+        if ck is None:
+            return False
+        saved, cfg = read_config(ck / CONFIG)
+    except (RsclvizError, OSError, ValueError):
+        return True
+    fingerprint = (saved.get("backbone") or {}).get("fingerprint")
+    return cfg.to_json() != tcfg.to_json() or fingerprint != load_backbone(backbone).fingerprint
+
+
+def _finished_summary(run: Path, tcfg: TrainConfig) -> dict | None:
+    """RUN/summary.json when RUN finished all of `tcfg`'s steps (trainer writes it last), else None."""
+    try:
+        s = json.loads((run / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return s if isinstance(s, dict) and s.get("steps") == tcfg.steps and (run / "model.safetensors").is_file() else None
 
 
 def _extraction_stages(job: _Job, ds, runs: dict, gen_inputs: dict) -> tuple[dict[int, list[tuple[str, Path]]], Path]:

@@ -59,7 +59,31 @@ def exit_with_parent(parent_pid: int) -> None:
 
 @contextmanager
 def spawn_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
-    """A ProcessPoolExecutor of `workers` spawned processes with WORKER_ENV and exit_with_parent."""
-    with worker_env(), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                           initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
-        yield pool
+    """A ProcessPoolExecutor of `workers` spawned processes with WORKER_ENV and exit_with_parent.
+    Leaving the block normally waits for the jobs; leaving it by an exception (a job's error,
+    Ctrl-C) cancels the queued jobs and stops the running ones at once instead of waiting for
+    them (a training job can run for an hour; what it wrote resumes from its checkpoint)."""
+    with worker_env():
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                   initializer=exit_with_parent, initargs=(os.getpid(),))
+        try:
+            yield pool
+        except BaseException:
+            stop_workers(pool)
+            raise
+        pool.shutdown(wait=True)
+
+
+def stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued jobs and terminate the pool's processes (ProcessPoolExecutor has a public
+    terminate_workers() from Python 3.14 on; before it, only its private process table)."""
+    if hasattr(pool, "terminate_workers"):
+        pool.terminate_workers()
+        return
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(timeout=10)

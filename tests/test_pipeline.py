@@ -121,6 +121,9 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     got = json.loads((out / "report.json").read_text())["representations"]
     strip = lambda rows: [{k: v for k, v in r.items() if k not in ("source", "meta")} for r in rows]  # noqa: E731
     assert strip(got) == strip(rep["representations"])
+    for kind in ("action_only", "rscl"):   # trained in workers (ref) and one after another (killed)
+        w = [(d / "runs" / f"{kind}-seed0" / "model.safetensors").read_bytes() for d in (ref, out)]
+        assert w[0] == w[1], kind
 
 
 def test_pipeline_bad_arguments(tmp_path, capsys):
@@ -211,3 +214,33 @@ def test_success_over_seeds_is_the_pooled_count_with_its_own_interval():
     assert got["seeds"] == [5 / 60, 0.0, 2 / 60]
     one = pooled_success([{"successes": 1, "episodes": 2, "success_rate": 0.5}])
     assert one["value"] == 0.5 and one["ci95"] == pytest.approx(list(wilson(1, 2)))
+
+
+def test_a_training_stage_keeps_a_finished_run_and_retrains_one_made_from_other_inputs(tmp_path, data_and_backbone,
+                                                                                      make_backbone):
+    """What a training stage finds in its run directory when its stamp is missing or stale: a
+    finished run with the same config and backbone is kept (not re-trained, its summary kept);
+    one with another config, or trained on another backbone, is removed and trained afresh (it
+    used to be "resumed" at its last step: zero steps, the old weights reported as new)."""
+    from rsclviz import pipeline as pl
+    from rsclviz.model.config import TrainConfig
+
+    data, backbone = data_and_backbone
+    run = tmp_path / "run"
+    cfg = TrainConfig.for_size("tiny", steps=3, batch_size=16)
+    first = pl._train_model(data, backbone, run, cfg, tmp_path / "cache", False)["summary"]
+    weights = (run / "model.safetensors").read_bytes()
+    again = pl._train_model(data, backbone, run, cfg, tmp_path / "cache", False)["summary"]
+    assert again == first and (run / "model.safetensors").read_bytes() == weights
+    assert first["resumed_from"] == 0 and first["steps"] == 3
+
+    longer = cfg.replace(steps=4, lr=cfg.lr * 2)
+    s = pl._train_model(data, backbone, run, longer, tmp_path / "cache", False)["summary"]
+    assert (s["steps"], s["resumed_from"]) == (4, 0)
+    assert json.loads((run / "config.json").read_text())["config"]["steps"] == 4
+
+    other = make_backbone(tmp_path / "bb2", data, steps=2)
+    s = pl._train_model(data, other, run, longer, tmp_path / "cache", False)["summary"]
+    assert s["resumed_from"] == 0
+    from rsclviz.model.backbone import load_backbone
+    assert json.loads((run / "config.json").read_text())["backbone"]["fingerprint"] == load_backbone(other).fingerprint

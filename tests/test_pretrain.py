@@ -85,7 +85,7 @@ def test_a_dead_render_worker_is_one_line(monkeypatch):
         def map(self, *a, **k):
             raise BrokenProcessPool("A process in the process pool was terminated abruptly")
 
-    monkeypatch.setattr(annotated, "ProcessPoolExecutor", DeadPool)
+    monkeypatch.setattr(annotated, "spawn_pool", DeadPool)
     with pytest.raises(RsclvizError, match="render worker process died") as e:
         annotated_frames(3, image_size=16, per_scene=1, per_view=1, bank_rollouts=1, workers=2)
     assert "\n" not in str(e.value)

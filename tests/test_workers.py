@@ -69,3 +69,25 @@ def test_a_worker_exits_when_its_parent_is_killed(tmp_path):
     while _alive(worker) and time.time() - t0 < 10:
         time.sleep(0.1)
     assert not _alive(worker), "the orphaned worker is still running"
+
+
+def _sleep_and_report(path: str) -> None:
+    with open(path + ".tmp", "w") as f:
+        f.write(str(os.getpid()))
+    os.replace(path + ".tmp", path)
+    time.sleep(120)
+
+
+def test_an_error_in_the_block_stops_the_running_jobs_instead_of_waiting_for_them(tmp_path):
+    pid_file = tmp_path / "w.pid"
+    t0 = time.time()
+    try:
+        with spawn_pool(1) as pool:
+            pool.submit(_sleep_and_report, str(pid_file))
+            while not pid_file.exists() and time.time() - t0 < 60:
+                time.sleep(0.1)
+            raise KeyboardInterrupt   # Ctrl-C while a long job runs
+    except KeyboardInterrupt:
+        pass
+    assert time.time() - t0 < 30
+    assert not _alive(int(pid_file.read_text()))

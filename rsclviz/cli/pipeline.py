@@ -34,8 +34,8 @@ def pipeline(
     projections: Annotated[str, typer.Option(help="trajectory figures: tsne,umap,pca or none")] = "tsne,umap",
     workers: Annotated[int, typer.Option(help="generator and evaluation worker processes")] = 2,
     train_jobs: Annotated[int, typer.Option(
-        help="models trained at once, one process and one core each (same weights as one after "
-             "another)")] = 1,
+        help="models trained at once, one process each with the trainer's torch threads (1 by "
+             "default: one core per model); the same weights as one after another")] = 1,
     evaluate: Annotated[int, typer.Option(help="closed-loop episodes per task and model (0: skip)")] = 0,
     rscl_reductions: Annotated[str, typer.Option(
         help="RS-CL models per seed, by loss reduction over anchors: mean (default), sum (the "
