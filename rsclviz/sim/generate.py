@@ -35,6 +35,7 @@ from rsclviz.sim.tasks import TASKS
 from rsclviz.validate import MAX_WORKERS, check_int
 from rsclviz.workers import spawn_pool
 
+
 @dataclass
 class GenerateResult:
     out: Path
@@ -142,18 +143,15 @@ def _run(todo: list, stage: Path, *, workers: int, progress: bool, total: int, a
             for job in jobs:
                 advance(*work(job))
             return
+        # spawn_pool cancels the queued jobs and stops the workers on any exception (Ctrl-C too)
         with spawn_pool(min(workers, len(jobs))) as pool:
-            futures = [pool.submit(work, job) for job in jobs]
             try:
+                futures = [pool.submit(work, job) for job in jobs]
                 for fut in as_completed(futures):
                     advance(*fut.result())
             except BrokenProcessPool:
                 raise RsclvizError(f"{stage}: a worker process died (out of memory or a crash); "
                                    f"rerun to resume the missing episodes") from None
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
 
 
 def work(job: tuple[EpisodeSpec | ReplaySpec, str]) -> tuple[int, bool]:
