@@ -342,9 +342,19 @@ def _train_model(data: Path, backbone: Path, run: Path, tcfg: TrainConfig, cache
     return {"summary": {k: v for k, v in s.items() if isinstance(v, (int, float, str))}}
 
 
+# TrainConfig fields that decide what is written beside the weights, never the weights (a test
+# trains with two checkpoint cadences and compares the bytes): a run differing only in them is kept
+BOOKKEEPING = ("log_every", "ckpt_every", "keep_checkpoints")
+
+
+def _model_fields(cfg: TrainConfig) -> dict:
+    return {k: v for k, v in cfg.to_json().items() if k not in BOOKKEEPING}
+
+
 def _made_from_other_inputs(run: Path, tcfg: TrainConfig, backbone: Path) -> bool:
-    """True when RUN's last checkpoint holds another config than `tcfg`, was trained on another
-    backbone, or cannot be read (a run without a checkpoint yet starts afresh anyway)."""
+    """True when RUN's last checkpoint holds another config than `tcfg` (BOOKKEEPING aside), was
+    trained on another backbone, or cannot be read (a run without a checkpoint yet starts afresh
+    anyway)."""
     try:
         ck = latest_checkpoint(run)
         if ck is None:
@@ -353,7 +363,7 @@ def _made_from_other_inputs(run: Path, tcfg: TrainConfig, backbone: Path) -> boo
     except (RsclvizError, OSError, ValueError):
         return True
     fingerprint = (saved.get("backbone") or {}).get("fingerprint")
-    return cfg.to_json() != tcfg.to_json() or fingerprint != load_backbone(backbone).fingerprint
+    return _model_fields(cfg) != _model_fields(tcfg) or fingerprint != load_backbone(backbone).fingerprint
 
 
 def _finished_summary(run: Path, tcfg: TrainConfig) -> dict | None:

@@ -234,6 +234,11 @@ def test_a_training_stage_keeps_a_finished_run_and_retrains_one_made_from_other_
     assert again == first and (run / "model.safetensors").read_bytes() == weights
     assert first["resumed_from"] == 0 and first["steps"] == 3
 
+    # another checkpoint cadence or log interval is the same model: kept, not retrained
+    bookkeeping = cfg.replace(ckpt_every=1, keep_checkpoints=5, log_every=2)
+    again = pl._train_model(data, backbone, run, bookkeeping, tmp_path / "cache", False)["summary"]
+    assert again == first and (run / "model.safetensors").read_bytes() == weights
+
     longer = cfg.replace(steps=4, lr=cfg.lr * 2)
     s = pl._train_model(data, backbone, run, longer, tmp_path / "cache", False)["summary"]
     assert (s["steps"], s["resumed_from"]) == (4, 0)
@@ -244,3 +249,24 @@ def test_a_training_stage_keeps_a_finished_run_and_retrains_one_made_from_other_
     assert s["resumed_from"] == 0
     from rsclviz.model.backbone import load_backbone
     assert json.loads((run / "config.json").read_text())["backbone"]["fingerprint"] == load_backbone(other).fingerprint
+
+
+def test_checkpoint_cadence_and_log_interval_do_not_change_the_weights(tmp_path, data_and_backbone):
+    """What makes BOOKKEEPING safe to ignore: writing a checkpoint every step or only at the end,
+    logging every step or every other, trains the same bytes."""
+    from rsclviz.model.config import TrainConfig
+    from rsclviz.pipeline import BOOKKEEPING
+    from rsclviz.train.trainer import train
+
+    data, backbone = data_and_backbone
+    cfg = TrainConfig.for_size("tiny", steps=3, batch_size=16)
+    weights = []
+    for i, changes in enumerate([dict(ckpt_every=1, keep_checkpoints=5, log_every=1),
+                                 dict(ckpt_every=100, keep_checkpoints=1, log_every=2)]):
+        assert set(changes) == set(BOOKKEEPING)
+        run = tmp_path / f"run{i}"
+        train(data, backbone, run, cfg.replace(**changes), cache_dir=tmp_path / "cache", progress=False)
+        weights.append((run / "model.safetensors").read_bytes())
+    n_ckpts = [len(list((tmp_path / f"run{i}" / "checkpoints").glob("step-*"))) for i in range(2)]
+    assert n_ckpts == [3, 1]   # the cadences did differ
+    assert weights[0] == weights[1]
