@@ -20,6 +20,13 @@ CAMERAS = ("front", "wrist")
 TASKS = ("reach the target", "open the door")
 
 
+def pytest_collection_modifyitems(items):
+    """The `slow` tests first (stable otherwise): with `-n 2` (.ci/run) the two workers then
+    share the rest and finish together, instead of one worker starting the 3-minute pipeline
+    test when the other has nothing left."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture(autouse=True)
 def one_thread():
     """Tiny models on a shared 2-core machine: one torch thread is 2-8x faster than two (OpenMP

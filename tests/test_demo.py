@@ -2,9 +2,12 @@
 
 import json
 
+import pytest
+
 from rsclviz.cli import main
 
 
+@pytest.mark.slow
 def test_demo_writes_report_and_reuses_its_data(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("RSCLVIZ_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "demo"

@@ -137,6 +137,7 @@ def test_dead_workers_raise_instead_of_hanging():
     assert "RsclvizError an evaluation worker process died" in r.stdout
 
 
+@pytest.mark.slow
 def test_tiny_policy_trained_on_a_handful_of_reach_episodes_beats_the_zero_policy(tmp_path):
     """End to end: generate 8 reach demonstrations (feedback expert), train the tiny model on
     them, and roll it out from the same 8 initial states (--states-from), under 3 evaluation

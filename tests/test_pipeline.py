@@ -30,6 +30,7 @@ def env(tmp_path):
     return e
 
 
+@pytest.mark.slow
 def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     # the reference trains its two models at once in worker processes; the killed-and-resumed
     # run below trains them one after another: the reports must be equal
