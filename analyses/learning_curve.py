@@ -6,8 +6,9 @@ For each training run of a pipeline (`RUN/runs/<model>-seed<s>/`) every checkpoi
 evaluation episodes per task (the evaluation seed stream, training scene families, new initial
 states). Training minutes at step N: the run's `metrics.jsonl` wall clock at the last logged step
 <= N, summed over sessions (a resumed run restarts its clock; the earlier sessions' last times are
-added). The pipeline keeps 2 checkpoints (every 100 steps); for a denser curve train with, e.g.,
-`--train-config` holding `ckpt_every = 50` and `keep_checkpoints = 100`.
+added). The pipeline keeps 2 checkpoints (every 100 steps); for a denser curve train into a new
+`--out` with, e.g., `--train-config` holding `ckpt_every = 50` and `keep_checkpoints = 100` (a
+finished run is kept whatever its checkpoint cadence: they do not change the weights).
 
 Writes `learning_curve.json`, `learning_curve.md` and `learning_curve.png/.pdf` (success with 95%
 Wilson intervals against minutes, one panel per task).

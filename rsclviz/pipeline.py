@@ -305,7 +305,7 @@ def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> 
     if job.train_jobs == 1 or len(todo) == 1:
         for name, t_inputs, run, tcfg in todo:
             job.log(f"[run]  {name}")
-            job.stages.mark(name, t_inputs, _train_model(data, backbone, run, tcfg, out / "cache", job.progress))
+            job.stages.mark(name, t_inputs, _logged(job, _train_model(data, backbone, run, tcfg, out / "cache", job.progress)))
     elif todo:
         # the tokens are encoded once, here, with the trainer's threads; the workers open them.
         # OUT/runs exists first: a fresh run that fails removes what it made, from the first
@@ -320,12 +320,18 @@ def _training_stages(job: _Job, data: Path, backbone: Path, bb_inputs: dict) -> 
                     futures[pool.submit(_train_model, data, backbone, run, tcfg, out / "cache", False)] = (name, t_inputs)
                 for fut in as_completed(futures):
                     name, t_inputs = futures[fut]
-                    job.stages.mark(name, t_inputs, fut.result())
+                    job.stages.mark(name, t_inputs, _logged(job, fut.result()))
                     job.log(f"[done] {name}")
             except BrokenProcessPool:
                 raise RsclvizError("a training worker process died (out of memory?); rerun to resume "
                                    "(finished models are kept, the others resume from their checkpoints)") from None
     return runs
+
+
+def _logged(job: _Job, result: dict) -> dict:
+    if result.get("note"):
+        job.log(f"[keep] {result['note']}")
+    return result
 
 
 def _train_model(data: Path, backbone: Path, run: Path, tcfg: TrainConfig, cache_dir: Path,
@@ -337,18 +343,32 @@ def _train_model(data: Path, backbone: Path, run: Path, tcfg: TrainConfig, cache
     if run.exists() and _made_from_other_inputs(run, tcfg, backbone):
         shutil.rmtree(run)
     s = _finished_summary(run, tcfg)
+    out: dict[str, Any] = {}
     if s is None:
         s = train(data, backbone, run, tcfg, resume=run.exists(), cache_dir=cache_dir, progress=progress)
-    return {"summary": {k: v for k, v in s.items() if isinstance(v, (int, float, str))}}
+    elif (kept := _checkpoint_config(run)[1]) is not None and any(
+            getattr(kept, k) != getattr(tcfg, k) for k in BOOKKEEPING):
+        out["note"] = (f"{run}: kept the finished run, whose checkpoints were written every "
+                       f"{kept.ckpt_every} steps ({kept.keep_checkpoints} kept), not as the train config "
+                       "asks; train into a new --out for other checkpoints")
+    return out | {"summary": {k: v for k, v in s.items() if isinstance(v, (int, float, str))}}
 
 
-# TrainConfig fields that decide what is written beside the weights, never the weights (a test
-# trains with two checkpoint cadences and compares the bytes): a run differing only in them is kept
-BOOKKEEPING = ("log_every", "ckpt_every", "keep_checkpoints")
+# TrainConfig fields that decide which checkpoints are kept, never the weights (a test trains with
+# two cadences and compares the bytes): a run differing only in them is kept (the pipeline says so).
+# log_every is not one: the reports average the last logged records.
+BOOKKEEPING = ("ckpt_every", "keep_checkpoints")
 
 
 def _model_fields(cfg: TrainConfig) -> dict:
     return {k: v for k, v in cfg.to_json().items() if k not in BOOKKEEPING}
+
+
+def _checkpoint_config(run: Path) -> tuple[dict, TrainConfig | None]:
+    """(saved config.json, its TrainConfig) of RUN's last checkpoint; ({}, None) without one.
+    Raises RsclvizError / OSError / ValueError when it cannot be read."""
+    ck = latest_checkpoint(run)
+    return ({}, None) if ck is None else read_config(ck / CONFIG)
 
 
 def _made_from_other_inputs(run: Path, tcfg: TrainConfig, backbone: Path) -> bool:
@@ -356,12 +376,11 @@ def _made_from_other_inputs(run: Path, tcfg: TrainConfig, backbone: Path) -> boo
     trained on another backbone, or cannot be read (a run without a checkpoint yet starts afresh
     anyway)."""
     try:
-        ck = latest_checkpoint(run)
-        if ck is None:
-            return False
-        saved, cfg = read_config(ck / CONFIG)
+        saved, cfg = _checkpoint_config(run)
     except (RsclvizError, OSError, ValueError):
         return True
+    if cfg is None:
+        return False
     fingerprint = (saved.get("backbone") or {}).get("fingerprint")
     return _model_fields(cfg) != _model_fields(tcfg) or fingerprint != load_backbone(backbone).fingerprint
 

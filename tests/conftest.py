@@ -21,9 +21,10 @@ TASKS = ("reach the target", "open the door")
 
 
 def pytest_collection_modifyitems(items):
-    """The `slow` tests first (stable otherwise): with `-n 2` (.ci/run) the two workers then
-    share the rest and finish together, instead of one worker starting the 3-minute pipeline
-    test when the other has nothing left."""
+    """The `slow` tests first (stable otherwise): with `-n 2 --dist worksteal` (.ci/run) one
+    worker starts on them while the other takes the short ones and then steals what is left of
+    its queue, so the two finish together instead of one starting the 3-minute pipeline test
+    when the other has nothing left (longest first is the classic list-scheduling rule)."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 

@@ -235,10 +235,15 @@ def test_a_training_stage_keeps_a_finished_run_and_retrains_one_made_from_other_
     assert again == first and (run / "model.safetensors").read_bytes() == weights
     assert first["resumed_from"] == 0 and first["steps"] == 3
 
-    # another checkpoint cadence or log interval is the same model: kept, not retrained
-    bookkeeping = cfg.replace(ckpt_every=1, keep_checkpoints=5, log_every=2)
-    again = pl._train_model(data, backbone, run, bookkeeping, tmp_path / "cache", False)["summary"]
-    assert again == first and (run / "model.safetensors").read_bytes() == weights
+    assert "note" not in pl._train_model(data, backbone, run, cfg, tmp_path / "cache", False)
+    # another checkpoint cadence is the same model: kept, not retrained, and the stage says so
+    bookkeeping = cfg.replace(ckpt_every=1, keep_checkpoints=5)
+    kept = pl._train_model(data, backbone, run, bookkeeping, tmp_path / "cache", False)
+    assert kept["summary"] == first and (run / "model.safetensors").read_bytes() == weights
+    assert f"kept the finished run, whose checkpoints were written every {cfg.ckpt_every} steps" in kept["note"]
+    # another log interval is not bookkeeping (the reports average the last logged records)
+    pl._train_model(data, backbone, run, cfg.replace(log_every=2), tmp_path / "cache", False)
+    assert json.loads((run / "config.json").read_text())["config"]["log_every"] == 2   # retrained
 
     longer = cfg.replace(steps=4, lr=cfg.lr * 2)
     s = pl._train_model(data, backbone, run, longer, tmp_path / "cache", False)["summary"]
@@ -254,7 +259,7 @@ def test_a_training_stage_keeps_a_finished_run_and_retrains_one_made_from_other_
 
 def test_checkpoint_cadence_and_log_interval_do_not_change_the_weights(tmp_path, data_and_backbone):
     """What makes BOOKKEEPING safe to ignore: writing a checkpoint every step or only at the end,
-    logging every step or every other, trains the same bytes."""
+    keeping 5 or 1, trains the same bytes."""
     from rsclviz.model.config import TrainConfig
     from rsclviz.pipeline import BOOKKEEPING
     from rsclviz.train.trainer import train
@@ -262,8 +267,7 @@ def test_checkpoint_cadence_and_log_interval_do_not_change_the_weights(tmp_path,
     data, backbone = data_and_backbone
     cfg = TrainConfig.for_size("tiny", steps=3, batch_size=16)
     weights = []
-    for i, changes in enumerate([dict(ckpt_every=1, keep_checkpoints=5, log_every=1),
-                                 dict(ckpt_every=100, keep_checkpoints=1, log_every=2)]):
+    for i, changes in enumerate([dict(ckpt_every=1, keep_checkpoints=5), dict(ckpt_every=100, keep_checkpoints=1)]):
         assert set(changes) == set(BOOKKEEPING)
         run = tmp_path / f"run{i}"
         train(data, backbone, run, cfg.replace(**changes), cache_dir=tmp_path / "cache", progress=False)

@@ -139,7 +139,10 @@ def test_umap_sets_a_persistent_numba_cache_dir(_cache, monkeypatch):
         def fit_transform(self, x):
             return np.zeros((len(x), seen["n_components"]))
 
-    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    # set, then removed: monkeypatch then restores "unset" after the test (a bare delenv of an
+    # unset variable records nothing, and project()'s own setting leaked into later tests)
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "unused")
+    monkeypatch.delenv("NUMBA_CACHE_DIR")
     monkeypatch.setitem(sys.modules, "umap", types.SimpleNamespace(UMAP=FakeUMAP))
     y = project(_x(n=20), "umap", 3, seed=4)
     assert y.shape == (20, 3)
