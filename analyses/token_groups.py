@@ -46,40 +46,41 @@ def group_accuracies(tokens: np.ndarray, groups: dict[str, list[int]], phase: np
     from rsclviz.metrics.knn import knn_accuracy
     from rsclviz.report import Protocol
 
-    n_boot = Protocol().n_boot
-
+    proto = Protocol()
+    kw = dict(k=proto.k_knn, metric=proto.knn_metric, n_boot=proto.n_boot, seed=seed)
     out = []
     for name, idx in groups.items():
         x = tokens[:, idx].mean(1)
-        p = knn_accuracy(x, phase, episode, group=task, n_boot=n_boot, seed=seed)
-        s = knn_accuracy(x, scene, episode, n_boot=n_boot, seed=seed)
+        p = knn_accuracy(x, phase, episode, group=task, **kw)
+        s = knn_accuracy(x, scene, episode, **kw)
         out.append({"group": name, "tokens": len(idx), "scene": s.accuracy, "progress": p.accuracy,
                     "progress_ci95": p.ci95, "progress_prior": p.chance_prior})
     return out
 
 
-def backbone_tokens(ref, ds, bb) -> tuple[np.ndarray, np.ndarray]:
+def backbone_tokens(ref, ds, bb) -> np.ndarray:
     """The backbone's tokens [N, T, d] of a backbone bundle's rows (`ref`, made by the pipeline
-    from dataset `ds` and backbone `bb`), episodes in sorted order; and `order` [N], the bundle's
-    row of each (the bundle's mean-pooled embeddings are checked against them)."""
+    from dataset `ds` and backbone `bb`), in the bundle's row order (its mean-pooled embeddings
+    are checked against them)."""
     import torch
 
     from rsclviz.errors import RsclvizError
 
     cams = list(bb.cameras)
-    chunks, order = [], []
+    tokens = None
     with torch.inference_mode():
         for i in np.unique(ref.episode):
             at = np.flatnonzero(ref.episode == i)
             e = ds.load_episode(int(i), frames=ref.frame[at], images=True, cameras=cams)
-            chunks.append(bb.encode(np.stack([e.images[c] for c in cams], 1), [e.task] * len(at)).tokens.float().numpy())
-            order.append(at)
-    tokens, order = np.concatenate(chunks), np.concatenate(order)
+            t = bb.encode(np.stack([e.images[c] for c in cams], 1), [e.task] * len(at)).tokens.float().numpy()
+            if tokens is None:
+                tokens = np.empty((len(ref.episode), *t.shape[1:]), np.float32)
+            tokens[at] = t
     pooled = tokens.mean(1)
-    if pooled.shape != ref.embeddings.shape or not np.allclose(pooled, ref.embeddings[order], atol=1e-4):
+    if pooled.shape != ref.embeddings.shape or not np.allclose(pooled, ref.embeddings, atol=1e-4):
         raise RsclvizError("the backbone's mean-pooled tokens differ from the bundle's rows "
                            "(another backbone or dataset than the bundle's)")
-    return tokens, order
+    return tokens
 
 
 def main() -> None:
@@ -106,15 +107,15 @@ def main() -> None:
         if prop.scene is None:
             raise RsclvizError(f"{prop_path}: no scene labels (a dataset without rsclviz scene families)")
         ds, bb = open_dataset(args.run / "data"), load_backbone(args.run / "backbone")
-        tokens, order = backbone_tokens(ref, ds, bb)
+        tokens = backbone_tokens(ref, ds, bb)
     except RsclvizError as e:
         raise SystemExit(f"token_groups: {e}") from None
-    phase = bundle_phases([prop])[0].labels[order]
+    phase = bundle_phases([prop])[0].labels
     cams = list(bb.cameras)
     text, views = bb.layout(len(cams))
     keypoint_token = getattr(getattr(bb, "cfg", None), "keypoints", 0) > 0
     rows = group_accuracies(tokens, token_groups(text, views, cams, keypoint_token, tokens.shape[1]), phase,
-                            prop.scene[order], prop.episode[order], prop.groups[order], seed=args.seed)
+                            prop.scene, prop.episode, prop.groups, seed=args.seed)
     table = [[r["group"], str(r["tokens"]), f"{100 * r['scene']:.1f}",
               f"{100 * r['progress']:.1f} [{100 * r['progress_ci95'][0]:.1f}, {100 * r['progress_ci95'][1]:.1f}]"]
              for r in rows]

@@ -88,9 +88,8 @@ def test_tokens_follow_the_bundle_rows_and_a_foreign_bundle_is_refused(tmp_path,
     perm = np.lexsort((frames, -eps))          # episodes in reverse order, frames increasing
     ref = Bundle(embeddings=emb[perm], states=np.zeros((len(emb), 2), np.float32), episode=eps[perm],
                  frame=frames[perm])
-    tokens, order = backbone_tokens(ref, ds, bb)
-    np.testing.assert_allclose(tokens.mean(1), ref.embeddings[order], atol=1e-5)
-    assert sorted(order) == list(range(len(emb)))
+    tokens = backbone_tokens(ref, ds, bb)
+    np.testing.assert_allclose(tokens.mean(1), ref.embeddings, atol=1e-5)   # in the bundle's row order
     wrong = Bundle(embeddings=emb[perm] + 1, states=ref.states, episode=ref.episode, frame=ref.frame)
     with pytest.raises(RsclvizError, match="differ from the bundle"):
         backbone_tokens(wrong, ds, bb)
