@@ -108,7 +108,7 @@ def main() -> None:
     result: dict = {"run": str(args.run), "seeds": seeds, "models": {}}
     tasks = sorted({p.name for s in seeds for kind, _, _ in models
                     for p in (args.run / "eval" / f"{kind}-seed{s}").glob("*") if (p / "eval.json").is_file()})
-    succ_rows, opt_rows = [], []
+    succ_rows, opt_rows, evals_all = [], [], []
     for kind, title, _ in models:
         evals, gaps = {}, []
         for s in seeds:
@@ -121,6 +121,7 @@ def main() -> None:
         result["models"][kind] = {"title": title, "optimisation": gaps, "success": {
             s: {t: {k: e[k] for k in ("successes", "episodes", "success_rate", "ci95")} for t, e in ev.items()}
             for s, ev in evals.items()}}
+        evals_all.append(evals)
         if tasks:
             succ_rows.append([title] + success_cells(evals, tasks))
         if gaps:
@@ -143,7 +144,10 @@ def main() -> None:
     if succ_rows:
         lines += ["", "## Closed-loop success per task (pooled over seeds)", ""]
         lines += table_lines(["model"] + tasks, succ_rows)
-        lines += ["", "- 95% Wilson intervals on the pooled counts; every model meets the same initial states"]
+        execute = sorted({e["protocol"].get("execute", 16) for m in evals_all for ev in m.values() for e in ev.values()})
+        lines += ["", "- 95% Wilson intervals on the pooled counts; the models of training seed s meet the "
+                  "same initial states, those of evaluation seed s",
+                  f"- {' / '.join(map(str, execute))} of each predicted chunk's 16 actions executed before re-planning"]
     if opt_rows:
         lines += ["", f"## Optimisation (means over the first / last {WINDOW} steps)", ""]
         lines += table_lines(["model", "final L_FM", "L_RS-CL start", "L_RS-CL end", "floor (end)",

@@ -82,6 +82,7 @@ class PipelineConfig:
     n_perm: int = 200
     generator_seed: int = 0
     eval_episodes: int = 0           # closed-loop episodes per task and model (0: no evaluation)
+    eval_execute: int = 16           # actions executed per predicted chunk of 16 before re-planning
     rscl_reductions: tuple[str, ...] = ("mean",)   # one RS-CL model per reduction (RSCL_MODELS)
 
     def __post_init__(self) -> None:
@@ -120,6 +121,7 @@ class PipelineConfig:
         for r in self.rscl_reductions:
             check_choice("rscl_reductions", r, tuple(RSCL_MODELS))
         check_int("eval_episodes", self.eval_episodes, 0)
+        check_int("eval_execute", self.eval_execute, 1, 16)
         for m in self.projections:
             check_choice("projections", m, ("tsne", "umap", "pca"))
 
@@ -424,21 +426,24 @@ def _extraction_stages(job: _Job, ds, runs: dict, gen_inputs: dict) -> tuple[dic
 
 
 def _evaluation_stages(job: _Job, runs: dict, gen_args) -> dict[str, dict]:
-    """OUT/eval/<kind>-seed<s>: closed-loop success of every model on the identical initial
-    states; returns {kind: {seed: success rate, ci95, episodes}}."""
+    """OUT/eval/<kind>-seed<s>: closed-loop success of every model, `cfg.eval_execute` actions
+    executed per chunk; the models of training seed s meet the identical initial states (those of
+    evaluation seed s). Returns {kind: {seed: success rate, ci95, episodes}}."""
     cfg, evals = job.cfg, {}
     for (kind, seed), run in runs.items():
         target = job.out / "eval" / f"{kind}-seed{seed}"
         ev_inputs = {"weights": _file_digest(run / "model.safetensors"), "n": cfg.eval_episodes,
                      "tasks": list(gen_args.tasks), "protocol": EVAL_PROTOCOL, "batch": BATCH}
+        if cfg.eval_execute != 16:  # absent at the default, so evaluations made before the option stay valid
+            ev_inputs["execute"] = cfg.eval_execute
 
         def stage_eval(run=run, target=target, seed=seed):
             per_task = [evaluate(run, t, episodes=cfg.eval_episodes, seed=seed, workers=job.workers,
-                                 progress=job.progress) for t in gen_args.tasks]
+                                 execute=cfg.eval_execute, progress=job.progress) for t in gen_args.tasks]
             for t, r in zip(gen_args.tasks, per_task):
                 write_eval(target / t, r)
             allr = summarize([e for r in per_task for e in r["per_episode"]],
-                             task=gen_args.tasks[0], run=str(run))
+                             task=gen_args.tasks[0], run=str(run), execute=cfg.eval_execute)
             write_eval(target, allr)
 
         job.stages.run(f"eval-{kind}-seed{seed}", ev_inputs, [target / "eval.json"], stage_eval)
@@ -451,8 +456,9 @@ def _evaluation_stages(job: _Job, runs: dict, gen_args) -> dict[str, dict]:
 def pooled_success(per_seed: list[dict]) -> dict:
     """One report entry from each seed's {successes, episodes}: successes pooled
     over the seeds with the Wilson 95% interval of the pooled count, and each seed's rate.
-    (Every seed meets the same initial states, so the pool is seeds x episodes trials of one
-    protocol; a mean rate shown with one seed's interval would mix two quantities.)"""
+    (Seed s's models meet the initial states of evaluation seed s, so the pool is seeds x
+    episodes trials of one protocol on as many initial states; a mean rate shown with one seed's
+    interval would mix two quantities.)"""
     k = sum(int(e["successes"]) for e in per_seed)
     n = sum(int(e["episodes"]) for e in per_seed)
     return {"value": k / n if n else float("nan"), "ci95": list(wilson(k, n)), "episodes": n,

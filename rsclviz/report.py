@@ -259,6 +259,11 @@ def render_markdown(report: dict) -> str:
             f"{format_accuracy(r['phase_accuracy'])} | {_fmt(c['value'], std=c.get('value_std'))} | "
             f"{_fmt(c['cross_episode']['value'], std=c['cross_episode'].get('value_std'))} | {null_s} |"
             + ((f" {format_accuracy(r['success'])} |" if "success" in r else " n/a |") if with_success else ""))
+    cfg = report.get("pipeline", {}).get("config", {})
+    if with_success and cfg.get("eval_episodes"):
+        lines += ["", f"Success: closed loop, {cfg['eval_episodes']} new initial states per task, model and "
+                  f"seed, pooled over the tasks and seeds (Wilson 95%); {cfg.get('eval_execute', 16)} of "
+                  "each predicted chunk's 16 actions executed before re-planning."]
     lines += ["", "Chance levels: majority label of the same candidate pool / guessing at the label "
               "frequencies:", ""]
     for r in report["representations"]:

@@ -55,6 +55,17 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     again = run_cli(ref, env)
     assert again.returncode == 0 and "[run]" not in again.stderr
     assert json.loads((ref / "report.json").read_text())["representations"] == rep["representations"]
+    # another execution horizon re-runs only the evaluations, and says so in eval.json and report.md
+    ex4 = run_cli(ref, env, extra=["--execute", "4"])
+    assert ex4.returncode == 0, ex4.stderr[-2000:]
+    assert {ln.split()[1] for ln in ex4.stderr.splitlines() if ln.startswith("[run]")} == {
+        "eval-action_only-seed0", "eval-rscl-seed0"}
+    assert json.loads((ref / "eval/rscl-seed0/reach/eval.json").read_text())["protocol"]["execute"] == 4
+    assert "4 of each predicted chunk's 16 actions" in (ref / "report.md").read_text()
+    back = run_cli(ref, env)   # the default again: the evaluations at 16, as at first
+    assert back.returncode == 0 and "[run]  eval-rscl-seed0" in back.stderr
+    assert json.loads((ref / "report.json").read_text())["representations"] == rep["representations"]
+    assert "16 of each predicted chunk's 16 actions" in (ref / "report.md").read_text()
 
     # the analysis scripts run on the pipeline's outputs and write their tables and figures
     root = Path(__file__).resolve().parent.parent
@@ -104,6 +115,7 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     assert "gap_ratio" in seeds_json["models"]["rscl_sum"]["optimisation"][0]
     assert "gap_ratio" not in seeds_json["models"]["action_only"]["optimisation"][0]
     assert re.search(r"\| RS-CL \(sum over anchors\) \| [01]/1 = [0-9.]+% \[", (tmp_path / "analyses" / "rscl_seeds.md").read_text())
+    assert "- 16 of each predicted chunk's 16 actions executed" in (tmp_path / "analyses" / "rscl_seeds.md").read_text()
 
     # kill a fresh pipeline as soon as its first training stage has finished, then resume
     out = tmp_path / "killed"
@@ -136,6 +148,10 @@ def test_pipeline_bad_arguments(tmp_path, capsys):
     assert "duplicate" in capsys.readouterr().err
     assert main(["pipeline", "--out", str(tmp_path / "p"), "--rscl-reductions", "mean,max"]) == 2
     assert "--rscl-reductions must be one of mean, sum, got 'max'" in capsys.readouterr().err
+    assert main(["pipeline", "--out", str(tmp_path / "p"), "--execute", "17"]) == 2
+    assert "--execute must be <= 16 (the limit), got 17" in capsys.readouterr().err
+    assert main(["pipeline", "--out", str(tmp_path / "p"), "--evaluate", "-1"]) == 2
+    assert "--evaluate must be >= 0, got -1" in capsys.readouterr().err
     assert not (tmp_path / "p").exists()
 
 

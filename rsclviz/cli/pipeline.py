@@ -37,6 +37,8 @@ def pipeline(
         help="models trained at once, one process each with the trainer's torch threads (1 by "
              "default: one core per model); the same weights as one after another")] = 1,
     evaluate: Annotated[int, typer.Option(help="closed-loop episodes per task and model (0: skip)")] = 0,
+    execute: Annotated[int, typer.Option(
+        help="evaluation: actions executed per predicted chunk of 16 before re-planning")] = 16,
     rscl_reductions: Annotated[str, typer.Option(
         help="RS-CL models per seed, by loss reduction over anchors: mean (default), sum (the "
              "paper's equation as written), or mean,sum")] = "mean",
@@ -51,14 +53,17 @@ def pipeline(
         raise RsclvizError(f"--seeds: expected integers like 0,1,2, got {seeds!r}") from None
     methods = tuple(m.strip() for m in projections.split(",") if m.strip() and m.strip() != "none")
     from rsclviz.model.config import read_toml
+    from rsclviz.validate import check_int
 
+    check_int("evaluate", evaluate, 0)   # named as the flags here: the config's fields are eval_*
+    check_int("execute", execute, 1, 16)
     settings = tuple(sorted(read_toml(train_config).items())) if train_config is not None else ()
     bb_settings = tuple(sorted(read_toml(backbone_config).items())) if backbone_config is not None else ()
     cfg = PipelineConfig(train_settings=settings, backbone_settings=bb_settings, preset=preset, seeds=seed_list, size=size, steps=steps,
                          pretrain_steps=pretrain_steps, backbone_objective=backbone_objective,
                          backbone_positives=backbone_positives, stride=stride, episodes=episodes,
                          tasks=tasks, image_size=image_size, expert=expert, projections=methods,
-                         eval_episodes=evaluate,
+                         eval_episodes=evaluate, eval_execute=execute,
                          rscl_reductions=tuple(r.strip() for r in rscl_reductions.split(",") if r.strip()))
     report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True),
                           train_jobs=train_jobs)
