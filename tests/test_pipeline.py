@@ -116,6 +116,19 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     assert "gap_ratio" not in seeds_json["models"]["action_only"]["optimisation"][0]
     assert re.search(r"\| RS-CL \(sum over anchors\) \| [01]/1 = [0-9.]+% \[", (tmp_path / "analyses" / "rscl_seeds.md").read_text())
     assert "- 16 of each predicted chunk's 16 actions executed" in (tmp_path / "analyses" / "rscl_seeds.md").read_text()
+    # success against the execution horizon: E = 16 is the pipeline's own evaluation, reused
+    r = subprocess.run([sys.executable, str(root / "analyses" / "execute_horizon.py"), "--run", str(ref),
+                        "--out", str(tmp_path / "analyses"), "--execute", "16,8", "--episodes", "1",
+                        "--tasks", "reach", "--workers", "1"], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    written = tmp_path / "analyses" / "execute_horizon"
+    assert sorted(p.relative_to(written).as_posix() for p in written.rglob("eval.json")) == [
+        f"{k}-seed0/e8/reach/eval.json" for k in ("action_only", "rscl", "rscl_sum")]
+    eh = json.loads((tmp_path / "analyses" / "execute_horizon.json").read_text())
+    assert eh["execute"] == [16, 8] and eh["models"]["rscl"]["16"]["0"]["reach"] == {
+        k: json.loads((ref / "eval/rscl-seed0/reach/eval.json").read_text())[k]
+        for k in ("successes", "episodes", "success_rate")}
+    assert (tmp_path / "analyses" / "execute_horizon.png").exists()
 
     # kill a fresh pipeline as soon as its first training stage has finished, then resume
     out = tmp_path / "killed"
