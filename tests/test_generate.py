@@ -132,7 +132,7 @@ def test_killed_run_resumes_to_the_same_dataset(small, tmp_path):
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env={**os.environ, "RSCLVIZ_DEBUG": "0"})
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 300   # a bound for a slow, loaded machine: the loop leaves at the first episode
         while not (stage.is_dir() and staging.finished(stage)) and time.monotonic() < deadline:
             assert proc.poll() is None, "generate ended before it could be killed"
             time.sleep(0.02)

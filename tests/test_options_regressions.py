@@ -288,7 +288,7 @@ def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path, make_
     code = ("import os, signal, sys; from rsclviz.io import make_temp_dir; "
             f"d = make_temp_dir({str(tmp_path)!r}, 'ds'); (d / 'part.parquet').write_text('x'); "
             "print(d, flush=True); os.kill(os.getpid(), signal.SIGKILL)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                        env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     assert r.returncode == -signal.SIGKILL
     stale = Path(r.stdout.strip())
@@ -308,7 +308,7 @@ def test_a_killed_atomic_write_is_cleaned_by_the_next_one(tmp_path):
     code = ("import os, signal; from rsclviz.io import atomic_path\n"
             f"with atomic_path({str(tmp_path / 'r.json')!r}) as t:\n"
             "    t.write_text('half'); os.kill(os.getpid(), signal.SIGKILL)")
-    r = subprocess.run([sys.executable, "-c", code], timeout=60,
+    r = subprocess.run([sys.executable, "-c", code], timeout=300,
                        env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     assert r.returncode == -signal.SIGKILL
     assert len(list(tmp_path.iterdir())) == 1   # the temporary

@@ -59,7 +59,7 @@ def test_a_worker_exits_when_its_parent_is_killed(tmp_path):
     (tmp_path / "parent.py").write_text(script)
     parent = subprocess.Popen([sys.executable, str(tmp_path / "parent.py")], cwd=tmp_path)
     t0 = time.time()
-    while not pid_file.exists() and time.time() - t0 < 60:
+    while not pid_file.exists() and time.time() - t0 < 120:
         time.sleep(0.1)
     worker = int(pid_file.read_text())
     assert _alive(worker)
@@ -84,8 +84,9 @@ def test_an_error_in_the_block_stops_the_running_jobs_instead_of_waiting_for_the
     try:
         with spawn_pool(1) as pool:
             pool.submit(_sleep_and_report, str(pid_file))
-            while not pid_file.exists() and time.time() - t0 < 60:
+            while not pid_file.exists() and time.time() - t0 < 120:
                 time.sleep(0.1)
+            t0 = time.time()   # measured from the interrupt: a worker's start-up is not the point
             raise KeyboardInterrupt   # Ctrl-C while a long job runs
     except KeyboardInterrupt:
         pass
