@@ -5,9 +5,11 @@ The paper executes all 16 actions of a chunk (Appendix F); the feedback experts 
 can be generated with act on what they see at every step, so a policy that re-plans more often
 can correct its own drift. This script scores every model of a pipeline (`RUN/runs/<model>-seed<s>`)
 at each E with `rsclviz.evaluate.evaluate` on the pipeline's protocol: `--episodes` new initial
-states per task, the models of training seed s on evaluation seed s's. An evaluation the pipeline
-already made (`RUN/eval/<model>-seed<s>/<task>/eval.json`, same episodes, seed and E) is reused;
-the others are written under `OUT/execute_horizon/` and reused when the script runs again.
+states per task, the models of training seed s on evaluation seed s's, the pipeline's models,
+seeds and tasks. The pipeline's own evaluation (`RUN/eval/<model>-seed<s>/`) is reused when its
+stamp says it was made of these weights with the same episodes and E; the others are written
+under `OUT/execute_horizon/` with the weights' digest and reused when the script runs again on
+the same weights.
 
 Writes `execute_horizon.json`, `execute_horizon.md` (per model and E: successes pooled over the
 seeds, Wilson 95%, each seed's count) and `execute_horizon.png/.pdf`.
@@ -19,31 +21,20 @@ Usage:
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 from common import parser, write_markdown
 from rscl_seeds import success_cells
 
-RUN_DIR = re.compile(r"^(.+)-seed(\d+)$")
+def current(result: dict, episodes: int, seed: int, execute: int, weights: str | None) -> bool:
+    """Whether an eval.json this script wrote holds this evaluation: the same weights (sha256
+    prefix), episodes, seed, execution horizon, batching and protocol version."""
+    from rsclviz.evaluate import BATCH, EVAL_PROTOCOL
 
-
-def model_runs(run: Path) -> dict[str, dict[int, Path]]:
-    """{model kind: {training seed: run directory}} of a pipeline's finished training runs."""
-    out: dict[str, dict[int, Path]] = {}
-    root = run / "runs"
-    for p in sorted(root.iterdir()) if root.is_dir() else []:
-        m = RUN_DIR.match(p.name)
-        if m and (p / "model.safetensors").is_file():
-            out.setdefault(m.group(1), {})[int(m.group(2))] = p
-    return out
-
-
-def matches(result: dict, episodes: int, seed: int, execute: int) -> bool:
-    """Whether an eval.json holds this evaluation (an eval.json without `execute` executed 16)."""
     p = result.get("protocol", {})
-    return (result.get("episodes") == episodes and p.get("seed") == seed
-            and p.get("execute", 16) == execute)
+    return (result.get("weights") == weights and weights is not None and result.get("episodes") == episodes
+            and p.get("seed") == seed and p.get("execute") == execute and p.get("batch") == BATCH
+            and p.get("version") == EVAL_PROTOCOL)
 
 
 def plot(result: dict, path: Path) -> list[Path]:
@@ -83,22 +74,45 @@ def main() -> None:
     ap = parser(__doc__)
     ap.add_argument("--execute", default="16,8,4,2", help="execution horizons E, comma separated (1..16)")
     ap.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task, model and E")
-    ap.add_argument("--tasks", default="reach,open_door,pick_place")
+    ap.add_argument("--tasks", default=None, help="a subset of the pipeline's tasks (default: all of them)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    from rsclviz.errors import RsclvizError
+
+    try:
+        run(args)
+    except RsclvizError as e:
+        raise SystemExit(f"error: {e}") from None
+
+
+def run(args) -> None:
     from rsclviz.evaluate import evaluate, write_eval
     from rsclviz.io import write_json
+    from rsclviz.io import file_sha256
+    from rsclviz.pipeline import Stages, config_from_json, evaluation_inputs
+    from rsclviz.validate import MAX_WORKERS, check_int
 
+    check_int("--episodes", args.episodes, 1)
+    check_int("--workers", args.workers, 1, MAX_WORKERS)
     try:
         horizons = sorted({int(e) for e in args.execute.split(",") if e.strip()}, reverse=True)
     except ValueError:
-        raise SystemExit(f"--execute: expected integers like 16,4, got {args.execute!r}") from None
+        raise SystemExit(f"error: --execute: expected integers like 16,4, got {args.execute!r}") from None
     if not horizons or not all(1 <= e <= 16 for e in horizons):
-        raise SystemExit(f"--execute: each horizon must be in 1..16, got {args.execute!r}")
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    runs = model_runs(args.run)
-    if not runs:
-        raise SystemExit(f"{args.run}/runs: no finished training runs; run `rsclviz pipeline --out {args.run}` first")
+        raise SystemExit(f"error: --execute: each horizon must be in 1..16, got {args.execute!r}")
+    meta = args.run / "pipeline.json"
+    if not meta.is_file():
+        raise SystemExit(f"error: {meta}: not found; run `rsclviz pipeline --out {args.run}` first")
+    cfg = config_from_json(json.loads(meta.read_text())["config"])
+    all_tasks = list(cfg.generate_args().tasks)
+    tasks = all_tasks if args.tasks is None else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    if not tasks or set(tasks) - set(all_tasks):
+        raise SystemExit(f"error: --tasks: expected some of the pipeline's tasks {', '.join(all_tasks)}, got {args.tasks!r}")
+    runs = {kind: {s: args.run / "runs" / f"{kind}-seed{s}" for s in cfg.seeds} for kind, _, _ in cfg.models()}
+    missing = [p.name for seeds in runs.values() for p in seeds.values() if not (p / "model.safetensors").is_file()]
+    if missing:
+        raise SystemExit(f"error: {args.run}/runs: {', '.join(missing)} not trained yet; run the pipeline to the end first")
+    stages = Stages(args.run, lambda m: None)
     result: dict = {"run": str(args.run), "episodes": args.episodes, "tasks": tasks, "execute": horizons,
                     "models": {}}
     rows = []
@@ -106,14 +120,20 @@ def main() -> None:
         for e in horizons:
             per_seed: dict[int, dict] = {}
             for s, run in sorted(seeds.items()):
+                weights = file_sha256(run / "model.safetensors")[:16]
+                theirs = args.run / "eval" / f"{model}-seed{s}"
+                # the pipeline's evaluation when its stamp says it is of these weights, E and episodes
+                pipeline_made = (cfg.eval_episodes == args.episodes and cfg.eval_execute == e and stages.done(
+                    f"eval-{model}-seed{s}", evaluation_inputs(cfg, run, all_tasks), [theirs / "eval.json"]))
                 for t in tasks:
                     mine = args.out / "execute_horizon" / f"{model}-seed{s}" / f"e{e}" / t / "eval.json"
-                    theirs = args.run / "eval" / f"{model}-seed{s}" / t / "eval.json"
-                    found = next((json.loads(p.read_text()) for p in (theirs, mine) if p.is_file()
-                                  and matches(json.loads(p.read_text()), args.episodes, s, e)), None)
-                    if found is None:
-                        found = evaluate(run, t, episodes=args.episodes, seed=s, workers=args.workers,
-                                         execute=e, progress=False)
+                    if pipeline_made:
+                        found = json.loads((theirs / t / "eval.json").read_text())
+                    elif mine.is_file() and current(found := json.loads(mine.read_text()), args.episodes, s, e, weights):
+                        pass
+                    else:
+                        found = {**evaluate(run, t, episodes=args.episodes, seed=s, workers=args.workers,
+                                            execute=e, progress=False), "weights": weights}
                         write_eval(mine.parent, found)
                     per_seed.setdefault(s, {})[t] = {k: found[k] for k in ("successes", "episodes", "success_rate")}
                     print(f"{model} seed {s} E={e} {t}: {found['successes']}/{found['episodes']}", flush=True)
@@ -121,12 +141,11 @@ def main() -> None:
             rows.append([model, str(e)] + success_cells(per_seed, tasks))
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "execute_horizon.json", result)
-    seeds = sorted({s for m in runs.values() for s in m})
     write_markdown(args.out / "execute_horizon.md", "Closed-loop success against the execution horizon",
-                   ["model", "E (actions per chunk)"] + [f"{t}" for t in tasks], rows,
+                   ["model", "E (actions per chunk)"] + tasks, rows,
                    [f"{args.episodes} new initial states per task, model, seed and E; training seed s's "
-                    f"models on evaluation seed s's (seeds {seeds}); successes pooled over the seeds, 95% "
-                    "Wilson intervals, each seed's count in brackets",
+                    f"models on evaluation seed s's (seeds {list(cfg.seeds)}); successes pooled over the "
+                    "seeds, 95% Wilson intervals, each seed's count in brackets",
                     "E = 16 executes every predicted action before re-planning (the paper's protocol)"])
     paths = plot(result, args.out / "execute_horizon")
     print("wrote", ", ".join(str(p) for p in paths))

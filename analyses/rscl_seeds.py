@@ -10,7 +10,7 @@ and writes `rscl_seeds.md` / `rscl_seeds.json`:
 - the representation table, mean +- sd over seeds (scene and task-progress KNN accuracy, CKNNA with
   every neighbour and CKNNA with same-episode neighbours excluded);
 - closed-loop success per task and model: successes pooled over seeds with a 95% Wilson interval,
-  and each seed's count (every model meets the same initial states);
+  and each seed's count (the models of training seed s meet evaluation seed s's initial states);
 - optimisation per model: final L_FM, and for RS-CL models the contrastive loss against its floor
   (the soft targets' entropy): gap = L_RS-CL - floor over the first and the last 10 steps, and
   their ratio (issue 11 item 3 asks for <= 0.3).

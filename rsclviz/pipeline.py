@@ -22,7 +22,7 @@ from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -158,6 +158,33 @@ class PipelineConfig:
     @property
     def extract_stride(self) -> int:
         return self.stride if self.stride is not None else (4 if self.preset == "quick" else 16)
+
+
+def config_from_json(d: dict) -> PipelineConfig:
+    """The PipelineConfig of a pipeline.json's "config" (JSON lists back to tuples; a field this
+    version does not know is dropped, one it added since takes its default)."""
+    fields = {f.name: f for f in dataclasses.fields(PipelineConfig)}
+    kw: dict[str, Any] = {}
+    for k, v in d.items():
+        if k not in fields:
+            continue
+        if k in ("train_settings", "backbone_settings"):
+            v = tuple(tuple(kv) for kv in v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kw[k] = v
+    return PipelineConfig(**kw)
+
+
+def evaluation_inputs(cfg: PipelineConfig, run: Path, tasks: Sequence[str]) -> dict:
+    """The inputs an evaluation stage's stamp is a digest of: the weights, episodes, tasks and
+    protocol (`execute` only when it is not the default 16, so evaluations made before the
+    option stay valid)."""
+    inputs = {"weights": _file_digest(run / "model.safetensors"), "n": cfg.eval_episodes,
+              "tasks": list(tasks), "protocol": EVAL_PROTOCOL, "batch": BATCH}
+    if cfg.eval_execute != 16:
+        inputs["execute"] = cfg.eval_execute
+    return inputs
 
 
 def _digest(obj: Any) -> str:
@@ -432,12 +459,12 @@ def _evaluation_stages(job: _Job, runs: dict, gen_args) -> dict[str, dict]:
     cfg, evals = job.cfg, {}
     for (kind, seed), run in runs.items():
         target = job.out / "eval" / f"{kind}-seed{seed}"
-        ev_inputs = {"weights": _file_digest(run / "model.safetensors"), "n": cfg.eval_episodes,
-                     "tasks": list(gen_args.tasks), "protocol": EVAL_PROTOCOL, "batch": BATCH}
-        if cfg.eval_execute != 16:  # absent at the default, so evaluations made before the option stay valid
-            ev_inputs["execute"] = cfg.eval_execute
+        ev_inputs = evaluation_inputs(cfg, run, gen_args.tasks)
 
         def stage_eval(run=run, target=target, seed=seed):
+            # the summary goes first: a stage killed while it rewrites the per-task files never
+            # leaves a matching stamp and summary beside another evaluation's per-task files
+            (target / "eval.json").unlink(missing_ok=True)
             per_task = [evaluate(run, t, episodes=cfg.eval_episodes, seed=seed, workers=job.workers,
                                  execute=cfg.eval_execute, progress=job.progress) for t in gen_args.tasks]
             for t, r in zip(gen_args.tasks, per_task):

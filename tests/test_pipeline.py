@@ -129,6 +129,12 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
         k: json.loads((ref / "eval/rscl-seed0/reach/eval.json").read_text())[k]
         for k in ("successes", "episodes", "success_rate")}
     assert (tmp_path / "analyses" / "execute_horizon.png").exists()
+    for bad, msg in ((["--tasks", "pick_place"], "--tasks: expected some of the pipeline's tasks"),
+                     (["--episodes", "0"], "--episodes must be >= 1"), (["--execute", "32"], "in 1..16")):
+        r = subprocess.run([sys.executable, str(root / "analyses" / "execute_horizon.py"), "--run", str(ref),
+                            "--out", str(tmp_path / "analyses"), *bad], capture_output=True, text=True, env=env,
+                           timeout=120)
+        assert r.returncode != 0 and r.stderr.count("\n") == 1 and msg in r.stderr, (bad, r.stderr)
 
     # kill a fresh pipeline as soon as its first training stage has finished, then resume
     out = tmp_path / "killed"
