@@ -53,7 +53,8 @@ def plot(result: dict, path: Path) -> list[Path]:
             k = [sum(by_e[str(e)][s][task]["successes"] for s in by_e[str(e)]) for e in horizons]
             n = [sum(by_e[str(e)][s][task]["episodes"] for s in by_e[str(e)]) for e in horizons]
             ci = [wilson(a, b) for a, b in zip(k, n)]
-            ax.errorbar(horizons, [100 * a / b for a, b in zip(k, n)], capsize=3, marker="o", label=model,
+            ax.errorbar(horizons, [100 * a / b for a, b in zip(k, n)], capsize=3, marker="o",
+                        label=result["titles"].get(model, model),
                         yerr=[[100 * (a / b - c[0]) for a, b, c in zip(k, n, ci)],
                               [100 * (c[1] - a / b) for a, b, c in zip(k, n, ci)]])
         ax.set_xscale("log", base=2)
@@ -109,12 +110,13 @@ def run(args) -> None:
     if not tasks or set(tasks) - set(all_tasks):
         raise SystemExit(f"error: --tasks: expected some of the pipeline's tasks {', '.join(all_tasks)}, got {args.tasks!r}")
     runs = {kind: {s: args.run / "runs" / f"{kind}-seed{s}" for s in cfg.seeds} for kind, _, _ in cfg.models()}
+    titles = {kind: title for kind, title, _ in cfg.models()}
     missing = [p.name for seeds in runs.values() for p in seeds.values() if not (p / "model.safetensors").is_file()]
     if missing:
         raise SystemExit(f"error: {args.run}/runs: {', '.join(missing)} not trained yet; run the pipeline to the end first")
     stages = Stages(args.run, lambda m: None)
     result: dict = {"run": str(args.run), "episodes": args.episodes, "tasks": tasks, "execute": horizons,
-                    "models": {}}
+                    "titles": titles, "models": {}}
     rows = []
     for model, seeds in runs.items():
         for e in horizons:
@@ -138,7 +140,7 @@ def run(args) -> None:
                     per_seed.setdefault(s, {})[t] = {k: found[k] for k in ("successes", "episodes", "success_rate")}
                     print(f"{model} seed {s} E={e} {t}: {found['successes']}/{found['episodes']}", flush=True)
             result["models"].setdefault(model, {})[str(e)] = per_seed
-            rows.append([model, str(e)] + success_cells(per_seed, tasks))
+            rows.append([titles[model], str(e)] + success_cells(per_seed, tasks))
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "execute_horizon.json", result)
     write_markdown(args.out / "execute_horizon.md", "Closed-loop success against the execution horizon",
