@@ -15,6 +15,8 @@ Wilson intervals against minutes, one panel per task).
 
 Usage:
     python analyses/learning_curve.py --run runs/quick [--episodes 20] [--tasks reach,open_door]
+
+(`--tasks` defaults to the pipeline's tasks.)
 """
 
 from __future__ import annotations
@@ -59,6 +61,20 @@ def checkpoints(run: Path) -> list[tuple[int, Path]]:
     found = [(int(m.group(1)), p) for p in root.iterdir() if p.is_dir() and (m := STEP_DIR.match(p.name))] \
         if root.is_dir() else []
     return sorted(found)
+
+
+def pipeline_tasks(run: Path) -> list[str]:
+    """The tasks the pipeline at `run` generated (its pipeline.json), so that no model is scored
+    on a task it never trained on; all three without a pipeline.json."""
+    import json
+
+    from rsclviz.pipeline import config_from_json
+    from rsclviz.sim.tasks import TASK_NAMES
+
+    meta = run / "pipeline.json"
+    if not meta.is_file():
+        return list(TASK_NAMES)
+    return list(config_from_json(json.loads(meta.read_text())["config"]).generate_args().tasks)
 
 
 def curve_table(points: list[dict]) -> tuple[list[str], list[list[str]]]:
@@ -110,7 +126,7 @@ def plot(points: list[dict], path: Path) -> list[Path]:
 def main() -> None:
     ap = parser(__doc__)
     ap.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and checkpoint")
-    ap.add_argument("--tasks", default="reach,open_door,pick_place")
+    ap.add_argument("--tasks", default=None, help="tasks to score (default: the pipeline's)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed stream")
     args = ap.parse_args()
@@ -121,7 +137,7 @@ def main() -> None:
     runs = sorted(p for p in (args.run / "runs").iterdir() if p.is_dir()) if (args.run / "runs").is_dir() else []
     if not runs:
         raise SystemExit(f"{args.run}/runs: no training runs; run `rsclviz pipeline --out {args.run}` first")
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    tasks = pipeline_tasks(args.run) if args.tasks is None else [t.strip() for t in args.tasks.split(",") if t.strip()]
     points: list[dict] = []
 
     def score(model: str, step: int, minutes: float | None, target: str | Path) -> None:

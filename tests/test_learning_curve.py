@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "analyses"))
-from learning_curve import checkpoints, curve_table, minutes_at, training_minutes  # noqa: E402
+from learning_curve import checkpoints, curve_table, minutes_at, pipeline_tasks, training_minutes  # noqa: E402
 
 
 def test_minutes_add_up_over_resumed_sessions():
@@ -41,3 +41,15 @@ def test_table_has_a_row_per_model_and_step_and_the_zero_policy_last():
     assert header == ["model", "step", "training min", "open_door success (%)", "reach success (%)"]
     assert [r[:3] for r in rows] == [["rscl-seed0", "100", "1.0"], ["rscl-seed0", "200", "2.0"], ["zero", "", ""]]
     assert rows[1][4].startswith("75.0 [0.0, 100.0] (3/4)") and rows[1][3] == ""
+
+
+def test_the_default_tasks_are_the_pipelines(tmp_path):
+    # a pipeline generated with two tasks: its models are never scored on the third
+    import json
+    from dataclasses import asdict
+
+    from rsclviz.pipeline import PipelineConfig
+
+    (tmp_path / "pipeline.json").write_text(json.dumps({"config": asdict(PipelineConfig(tasks="reach,open_door"))}))
+    assert sorted(pipeline_tasks(tmp_path)) == ["open_door", "reach"]
+    assert sorted(pipeline_tasks(tmp_path / "absent")) == ["open_door", "pick_place", "reach"]
