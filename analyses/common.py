@@ -64,3 +64,22 @@ def provenance(report: dict, run: Path) -> str:
     seeds = report.get("seeds") or p.get("config", {}).get("seeds")
     return (f"measured on {run} ({ds.get('episodes', '?')} episodes, stride {ds.get('stride', '?')}, "
             f"training seeds {seeds}); 95% bootstrap intervals over episodes")
+
+
+def save_success_panels(fig, axes, tasks: list[str], path: Path) -> list[Path]:
+    """Finish a row of per-task success panels (titles, a 0-100% y axis labelled on the first,
+    the legend on the last), save it as PNG + PDF and close it; returns the written paths."""
+    import matplotlib.pyplot as plt
+
+    from rsclviz.viz.figures import save_figure
+
+    for ax, task in zip(axes[0], tasks):
+        ax.set_title(task)
+        ax.set_ylim(-2, 102)
+    axes[0][0].set_ylabel("success (%)")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    try:
+        return save_figure(fig, path)
+    finally:
+        plt.close(fig)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from common import parser, write_markdown
+from common import parser, save_success_panels, write_markdown
 from rscl_seeds import success_cells
 
 def current(result: dict, episodes: int, seed: int, execute: int, weights: str | None) -> bool:
@@ -44,7 +44,6 @@ def plot(result: dict, path: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     from rsclviz.evaluate import wilson
-    from rsclviz.viz.figures import save_figure
 
     tasks, horizons = result["tasks"], result["execute"]
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
@@ -59,16 +58,8 @@ def plot(result: dict, path: Path) -> list[Path]:
                               [100 * (c[1] - a / b) for a, b, c in zip(k, n, ci)]])
         ax.set_xscale("log", base=2)
         ax.set_xticks(horizons, [str(e) for e in horizons])
-        ax.set_title(task)
         ax.set_xlabel("actions executed per chunk of 16")
-        ax.set_ylim(-2, 102)
-    axes[0][0].set_ylabel("success (%)")
-    axes[0][-1].legend(fontsize=8)
-    fig.tight_layout()
-    try:
-        return save_figure(fig, path)
-    finally:
-        plt.close(fig)
+    return save_success_panels(fig, axes, tasks, path)
 
 
 def main() -> None:

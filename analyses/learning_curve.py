@@ -24,7 +24,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from common import parser, write_markdown
+from common import parser, save_success_panels, write_markdown
 
 STEP_DIR = re.compile(r"^step-(\d+)$")
 
@@ -97,7 +97,6 @@ def plot(points: list[dict], path: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rsclviz.viz.figures import save_figure
 
     tasks = sorted({p["task"] for p in points})
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
@@ -111,16 +110,8 @@ def plot(points: list[dict], path: Path) -> list[Path]:
         zero = [p for p in points if p["model"] == "zero" and p["task"] == task]
         if zero:
             ax.axhline(100 * zero[0]["success_rate"], color="grey", ls="--", lw=1, label="zero action")
-        ax.set_title(task)
         ax.set_xlabel("training minutes")
-        ax.set_ylim(-2, 102)
-    axes[0][0].set_ylabel("success (%)")
-    axes[0][-1].legend(fontsize=8)
-    fig.tight_layout()
-    try:
-        return save_figure(fig, path)
-    finally:
-        plt.close(fig)
+    return save_success_panels(fig, axes, tasks, path)
 
 
 def main() -> None:
