@@ -80,7 +80,6 @@ def main() -> None:
 def run(args) -> None:
     from rsclviz.evaluate import evaluate, write_eval
     from rsclviz.io import write_json
-    from rsclviz.io import file_sha256
     from rsclviz.pipeline import Stages, config_from_json, evaluation_inputs
     from rsclviz.validate import MAX_WORKERS, check_int
 
@@ -110,23 +109,27 @@ def run(args) -> None:
                     "titles": titles, "models": {}}
     rows = []
     for model, seeds in runs.items():
+        # once per run: the weights' digest (hashed once, in the stage inputs) and whether the
+        # pipeline's own evaluation is of these weights (its stamp matches)
+        stamped, weights = {}, {}
+        for s, run in seeds.items():
+            inputs = evaluation_inputs(cfg, run, all_tasks)
+            weights[s] = inputs["weights"]
+            stamped[s] = stages.done(f"eval-{model}-seed{s}", inputs, [args.run / "eval" / f"{model}-seed{s}" / "eval.json"])
         for e in horizons:
             per_seed: dict[int, dict] = {}
             for s, run in sorted(seeds.items()):
-                weights = file_sha256(run / "model.safetensors")[:16]
                 theirs = args.run / "eval" / f"{model}-seed{s}"
-                # the pipeline's evaluation when its stamp says it is of these weights, E and episodes
-                pipeline_made = (cfg.eval_episodes == args.episodes and cfg.eval_execute == e and stages.done(
-                    f"eval-{model}-seed{s}", evaluation_inputs(cfg, run, all_tasks), [theirs / "eval.json"]))
+                pipeline_made = stamped[s] and cfg.eval_episodes == args.episodes and cfg.eval_execute == e
                 for t in tasks:
                     mine = args.out / "execute_horizon" / f"{model}-seed{s}" / f"e{e}" / t / "eval.json"
                     if pipeline_made:
                         found = json.loads((theirs / t / "eval.json").read_text())
-                    elif mine.is_file() and current(found := json.loads(mine.read_text()), args.episodes, s, e, weights):
+                    elif mine.is_file() and current(found := json.loads(mine.read_text()), args.episodes, s, e, weights[s]):
                         pass
                     else:
                         found = {**evaluate(run, t, episodes=args.episodes, seed=s, workers=args.workers,
-                                            execute=e, progress=False), "weights": weights}
+                                            execute=e, progress=False), "weights": weights[s]}
                         write_eval(mine.parent, found)
                     per_seed.setdefault(s, {})[t] = {k: found[k] for k in ("successes", "episodes", "success_rate")}
                     print(f"{model} seed {s} E={e} {t}: {found['successes']}/{found['episodes']}", flush=True)

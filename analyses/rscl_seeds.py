@@ -108,7 +108,7 @@ def main() -> None:
     result: dict = {"run": str(args.run), "seeds": seeds, "models": {}}
     tasks = sorted({p.name for s in seeds for kind, _, _ in models
                     for p in (args.run / "eval" / f"{kind}-seed{s}").glob("*") if (p / "eval.json").is_file()})
-    succ_rows, opt_rows, evals_all = [], [], []
+    succ_rows, opt_rows, horizons = [], [], set()
     for kind, title, _ in models:
         evals, gaps = {}, []
         for s in seeds:
@@ -121,7 +121,7 @@ def main() -> None:
         result["models"][kind] = {"title": title, "optimisation": gaps, "success": {
             s: {t: {k: e[k] for k in ("successes", "episodes", "success_rate", "ci95")} for t, e in ev.items()}
             for s, ev in evals.items()}}
-        evals_all.append(evals)
+        horizons |= {e["protocol"].get("execute", 16) for ev in evals.values() for e in ev.values()}
         if tasks:
             succ_rows.append([title] + success_cells(evals, tasks))
         if gaps:
@@ -144,10 +144,9 @@ def main() -> None:
     if succ_rows:
         lines += ["", "## Closed-loop success per task (pooled over seeds)", ""]
         lines += table_lines(["model"] + tasks, succ_rows)
-        execute = sorted({e["protocol"].get("execute", 16) for m in evals_all for ev in m.values() for e in ev.values()})
         lines += ["", "- 95% Wilson intervals on the pooled counts; the models of training seed s meet the "
                   "same initial states, those of evaluation seed s",
-                  f"- {' / '.join(map(str, execute))} of each predicted chunk's 16 actions executed before re-planning"]
+                  f"- {' / '.join(map(str, sorted(horizons)))} of each predicted chunk's 16 actions executed before re-planning"]
     if opt_rows:
         lines += ["", f"## Optimisation (means over the first / last {WINDOW} steps)", ""]
         lines += table_lines(["model", "final L_FM", "L_RS-CL start", "L_RS-CL end", "floor (end)",

@@ -163,7 +163,7 @@ class PipelineConfig:
 def config_from_json(d: dict) -> PipelineConfig:
     """The PipelineConfig of a pipeline.json's "config" (JSON lists back to tuples; a field this
     version does not know is dropped, one it added since takes its default)."""
-    fields = {f.name: f for f in dataclasses.fields(PipelineConfig)}
+    fields = {f.name for f in dataclasses.fields(PipelineConfig)}
     kw: dict[str, Any] = {}
     for k, v in d.items():
         if k not in fields:
