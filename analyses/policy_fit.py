@@ -130,7 +130,8 @@ def main() -> None:
         res = {"k-NN on state + object positions, held-out episodes":
                knn_r2(np.concatenate([st, obj], 1), true[:, 0], ep)}
         for name, pol in pols.items():
-            pred = policy_chunks(pol, ds, ep, fr, st, args.samples, args.steps)
+            seen = np.concatenate([st, obj], 1) if pol.config.oracle_objects else st   # its state
+            pred = policy_chunks(pol, ds, ep, fr, seen, args.samples, args.steps)
             res[f"{name}: one sample"] = r2_per_dim(pred[0], true)
             res[f"{name}: mean of {args.samples}"] = r2_per_dim(pred.mean(0), true)
         for est, r2 in res.items():

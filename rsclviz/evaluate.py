@@ -221,6 +221,7 @@ def checkpoint_policy(run: str | os.PathLike, execute: int = 16, seed: int = 0) 
     pol = load_policy(run)
     cams = list(pol.backbone.cameras)
     horizon, adim = pol.config.horizon, pol.vla.action_dim
+    parts = ("state", "objects") if pol.config.oracle_objects else ("state",)   # see TrainConfig.oracle_objects
 
     def act(images, obs, texts, keys):
         missing = sorted({c for im in images for c in cams if c not in im})
@@ -231,7 +232,8 @@ def checkpoint_policy(run: str | os.PathLike, execute: int = 16, seed: int = 0) 
                              for k in keys])
         with torch.inference_mode():
             tokens = pol.encode(img, list(texts))
-            state = torch.as_tensor(np.stack([o["state"] for o in obs]), dtype=torch.float32)
+            state = torch.as_tensor(np.stack([np.concatenate([o[k] for k in parts]) for o in obs]),
+                                    dtype=torch.float32)
             chunks = pol.predict(tokens, state, noise=noise)
         return list(chunks[:, :execute].numpy())
 

@@ -66,6 +66,10 @@ class TrainConfig:
     num_inference_steps: int = 4
     mask_padded_actions: bool = True  # padded steps after the episode end do not count in L_FM
     action_norm: str = "min_max"      # min_max (GR00T: [min, max] -> [-1, 1]) | mean_std (z-score)
+    oracle_objects: bool = False      # a diagnostic, not a policy: the state the decoder reads gets
+    #                                   the task objects' true positions appended (annotated.
+    #                                   oracle_state), so success measures the decoder given perfect
+    #                                   perception; needs a generated dataset and rscl = false
     # -- RS-CL -------------------------------------------------------------------------------
     rscl: bool = True
     tau: float = 0.2
@@ -147,8 +151,11 @@ class TrainConfig:
         check_choice("augmentation", self.augmentation, AUGMENTATIONS, w)
         check_choice("lambda_schedule", self.lambda_schedule, LAMBDA_SCHEDULES, w)
         check_choice("action_norm", self.action_norm, ACTION_NORMS, w)
-        for name in ("rscl", "mask_padded_actions"):
+        for name in ("rscl", "mask_padded_actions", "oracle_objects"):
             check_bool(name, getattr(self, name), w)
+        if self.oracle_objects and self.rscl:
+            bad("oracle_objects is an action-only diagnostic (RS-CL's soft targets are defined on the "
+                "proprioceptive state): set rscl = false (--no-rscl)")
         for name, hi in LIMITS.items():
             check_int(name, getattr(self, name), 1, hi, w)
         check_int("n_future_tokens", self.n_future_tokens, 0, LIMITS["horizon"], w)

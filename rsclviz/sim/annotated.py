@@ -80,6 +80,17 @@ def object_labels(task: str, layout: dict[str, Any], env_state: np.ndarray) -> t
     return y, m
 
 
+def oracle_state(task: str, layout: dict[str, Any], state: np.ndarray, env_state: np.ndarray) -> np.ndarray:
+    """The perception oracle's state float32 [T, S + LABEL_DIM]: the proprioceptive state [T, S]
+    with the task objects' true positions appended (`object_labels`; 0 for the objects of other
+    tasks). What a model trained with `TrainConfig.oracle_objects` reads in training (from a
+    generated dataset's layouts and `observation.environment_state`) and in evaluation (from
+    `TaskEnv.observation()["objects"]`): a diagnostic of the action decoder given perfect
+    perception, not a deployable policy."""
+    labels, _ = object_labels(task, layout, np.asarray(env_state, np.float32).reshape(len(state), -1))
+    return np.concatenate([np.asarray(state, np.float32).reshape(len(state), -1), labels], axis=1)
+
+
 def object_points(labels: np.ndarray) -> np.ndarray:
     """Labels [T, LABEL_DIM] -> one world point per object of `LABELS` [T, len(LABELS), 3] (a 2-d
     label, the place target, lies on the table surface)."""

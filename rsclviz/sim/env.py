@@ -2,7 +2,7 @@
 evaluator uses to run a policy in exactly the initial state an expert saw.
 
     env = TaskEnv("pick_place", family=2, variant=17, seed=5)
-    obs = env.reset()                 # {"state": [10], "joints": [9], "env_state": [8]}
+    obs = env.reset()                 # {"state": [10], "joints": [9], "env_state": [8], "objects": [11]}
     obs = env.step(action)            # action [7]: ee delta pos (3), delta axis-angle (3), gripper
     images = env.render()             # {"left_shoulder": uint8 [H, W, 3], ...}
     ok, info = env.success()
@@ -108,10 +108,16 @@ class TaskEnv:
         return self.observation()
 
     def observation(self) -> dict[str, np.ndarray]:
-        """state [10], joints [9] (arm 7 + fingers 2), env_state [8] (float64)."""
+        """state [10], joints [9] (arm 7 + fingers 2), env_state [8] (float64), objects
+        [LABEL_DIM] (float32: the task objects' true positions, `annotated.object_labels`; only a
+        perception-oracle model, `TrainConfig.oracle_objects`, reads them)."""
+        from rsclviz.sim.annotated import object_labels   # lazy: annotated imports this module
+
+        env_state = self.task.env_state(self.model, self.data)
         return {"state": state_vector(self.model, self.data),
                 "joints": self.data.qpos[:arm.N_JOINTS].copy(),
-                "env_state": self.task.env_state(self.model, self.data)}
+                "env_state": env_state,
+                "objects": object_labels(self.task.name, self.layout, env_state[None].astype(np.float32))[0][0]}
 
     def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
         """Apply one 7-d action for one control step (1/20 s); returns the new observation."""

@@ -3,7 +3,8 @@
     data = TrainData.from_cache(ds, cache, horizon=16)
     b = data.batch(rows)      # rows: int array of sample indices
     b["tokens"]       float32 [B, N, d]   backbone tokens (from the cache, or re-encoded)
-    b["state"]        float32 [B, S]      raw proprioceptive state q_t
+    b["state"]        float32 [B, S]      raw proprioceptive state q_t (with `oracle`, the task
+                                          objects' true positions appended: S = 10 + LABEL_DIM)
     b["actions"]      float32 [B, H, A]   raw action chunk a_t .. a_{t+H-1}; past the episode end
                                           the last action is repeated ...
     b["valid"]        bool    [B, H]      ... and marked invalid (False)
@@ -53,7 +54,7 @@ class TrainData:
         return len(self.states)
 
     @staticmethod
-    def _numeric(ds, order: list[tuple[int, int]] | None, horizon: int):
+    def _numeric(ds, order: list[tuple[int, int]] | None, horizon: int, oracle: bool = False):
         states, actions, chunk, valid, episode, frame = [], [], [], [], [], []
         at = 0
         for i in ds.episode_indices:
@@ -62,6 +63,8 @@ class TrainData:
                 if key not in ep.features:
                     raise RsclvizError(f"{ds.root}: no {key!r} feature")
             st = np.asarray(ep.features[STATE_KEY], np.float32).reshape(ep.length, -1)
+            if oracle:
+                st = _oracle_states(ds, i, ep, st)
             ac = np.asarray(ep.features[ACTION_KEY], np.float32).reshape(ep.length, -1)
             t = np.arange(ep.length)
             idx = t[:, None] + np.arange(horizon)[None]
@@ -76,8 +79,8 @@ class TrainData:
                 np.concatenate(valid), np.concatenate(episode), np.concatenate(frame))
 
     @classmethod
-    def from_cache(cls, ds, cache, horizon: int) -> "TrainData":
-        st, ac, ch, va, ep, fr = cls._numeric(ds, None, horizon)
+    def from_cache(cls, ds, cache, horizon: int, oracle: bool = False) -> "TrainData":
+        st, ac, ch, va, ep, fr = cls._numeric(ds, None, horizon, oracle)
         if len(cache.rows) != len(st) or not (np.array_equal(cache.rows[:, 0], ep)
                                               and np.array_equal(cache.rows[:, 1], fr)):
             raise RsclvizError(f"{cache.path}: feature cache rows do not match {ds.root}")
@@ -86,9 +89,9 @@ class TrainData:
                    cache.view_slices, cache.text_slice)
 
     @classmethod
-    def from_backbone(cls, ds, backbone, horizon: int) -> "TrainData":
+    def from_backbone(cls, ds, backbone, horizon: int, oracle: bool = False) -> "TrainData":
         """Re-encode the frames through the backbone at every batch (images held in memory)."""
-        st, ac, ch, va, ep, fr = cls._numeric(ds, None, horizon)
+        st, ac, ch, va, ep, fr = cls._numeric(ds, None, horizon, oracle)
         cams = list(backbone.cameras)
         imgs, texts = [], []
         for i in ds.episode_indices:
@@ -109,3 +112,16 @@ class TrainData:
                 "actions": torch.from_numpy(self.actions[self.chunk[rows]]),
                 "valid": torch.from_numpy(self.valid[rows]),
                 "next_action": torch.from_numpy(self.actions[rows])}
+
+
+def _oracle_states(ds, i: int, ep, st: np.ndarray) -> np.ndarray:
+    """Episode i's states [T, 10] -> [T, 10 + LABEL_DIM] with its task objects' true positions
+    (`rsclviz.sim.annotated.oracle_state`, from the generator's episode metadata)."""
+    from rsclviz.sim.annotated import TASKS, oracle_state
+
+    meta = ds.episode_meta(i)
+    env = ep.features.get("observation.environment_state")
+    if meta.get("task_name") not in TASKS or "layout" not in meta or env is None:
+        raise RsclvizError(f"{ds.root}: oracle_objects needs a dataset made by `rsclviz generate` "
+                           f"(episode {i} has no task layout or environment state)")
+    return oracle_state(meta["task_name"], meta["layout"], st, env)

@@ -142,7 +142,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)   # the model's initial weights
     ds, bb, tdata, cache_info = _training_data(data, backbone, cfg, cache_dir, use_cache, dist, progress)
-    vla = _model(ds, bb, cfg)
+    vla = _model(ds, bb, cfg, tdata)
     opt, names = make_optimizer(vla, cfg)
     start = int(ckpt.load_training_state(ck_dir, vla, opt)["step"]) if ck_dir is not None else 0
     config_json = {"format": ckpt.FORMAT, "config": cfg.to_json(), "model": vla.meta(),
@@ -229,7 +229,7 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
     if n_frames < cfg.batch_size:
         raise RsclvizError(f"{ds.root}: {n_frames} frames, fewer than the batch_size {cfg.batch_size}")
     if not use_cache:
-        return (ds, bb, TrainData.from_backbone(ds, bb, cfg.horizon),
+        return (ds, bb, TrainData.from_backbone(ds, bb, cfg.horizon, cfg.oracle_objects),
                 {"path": None, "status": "disabled (re-encoding every batch)"})
     root = Path(cache_dir) if cache_dir is not None else Path(backbone) / "cache"
     if dist.is_main:
@@ -237,12 +237,13 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
     barrier(dist)
     if not dist.is_main:
         cache = FeatureCache.open_or_build(ds, bb, root, build=False)
-    return (ds, bb, TrainData.from_cache(ds, cache, cfg.horizon),
+    return (ds, bb, TrainData.from_cache(ds, cache, cfg.horizon, cfg.oracle_objects),
             {"path": os.fspath(cache.path), "key": cache.key, "status": cache.status})
 
 
-def _model(ds, bb, cfg: TrainConfig) -> VLA:
-    """A new VLA for the backbone's width, normalising with the dataset's state range and its action
+def _model(ds, bb, cfg: TrainConfig, tdata: TrainData) -> VLA:
+    """A new VLA for the backbone's width, normalising with the dataset's state range (and, with
+    `oracle_objects`, the training frames' range of the appended object positions) and its action
     range (`action_norm` min_max) or mean and std (mean_std)."""
     st, ac = ds.stats or {}, ds.stats or {}
     if "observation.state" not in st or "action" not in ac:
@@ -252,7 +253,11 @@ def _model(ds, bb, cfg: TrainConfig) -> VLA:
         a_lo, a_hi = z.lo, z.hi
     else:
         a_lo, a_hi = ac["action"]["min"], ac["action"]["max"]
-    return VLA(cfg, bb.d, st["observation.state"]["min"], st["observation.state"]["max"], a_lo, a_hi)
+    s_lo, s_hi = st["observation.state"]["min"], st["observation.state"]["max"]
+    if cfg.oracle_objects:
+        extra = tdata.states[:, len(s_lo):]
+        s_lo, s_hi = [*s_lo, *extra.min(0).tolist()], [*s_hi, *extra.max(0).tolist()]
+    return VLA(cfg, bb.d, s_lo, s_hi, a_lo, a_hi)
 
 
 def _prepare_out(out: Path, backbone, bb, start: int) -> list[dict]:

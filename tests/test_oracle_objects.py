@@ -1,0 +1,98 @@
+"""The perception-oracle diagnostic (`TrainConfig.oracle_objects`): the decoder's state gets the
+task objects' true positions, identical in training (from the dataset) and in evaluation (from
+the environment), and the option refuses what it cannot mean."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rsclviz.cli import main
+from rsclviz.errors import RsclvizError
+from rsclviz.model.config import TrainConfig
+from rsclviz.sim.annotated import LABEL_DIM, label_slices
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    """Three generated episodes (one per task, 16 x 16 frames) and a tiny backbone on them."""
+    from rsclviz.sim.generate import generate
+    from rsclviz.sim.plan import make_args
+    from rsclviz.train.pretrain import pretrain_backbone
+
+    root = tmp_path_factory.mktemp("oracle")
+    data = root / "data"
+    generate(data, make_args(preset=None, episodes=3, tasks="reach,open_door,pick_place", families="0",
+                             image_size=16, seed=0, replay_from=None, expert="feedback"),
+             workers=1, progress=False)
+    pretrain_backbone(data, root / "bb", size="tiny", steps=2, batch_size=16, progress=False)
+    return data, root / "bb"
+
+
+def test_oracle_needs_action_only_training():
+    with pytest.raises(RsclvizError, match="oracle_objects is an action-only diagnostic.*rscl = false"):
+        TrainConfig.for_size("tiny", oracle_objects=True)
+    assert TrainConfig.for_size("tiny", oracle_objects=True, rscl=False).oracle_objects
+
+
+def test_training_states_carry_the_true_objects_and_evaluation_sees_the_same(generated):
+    """Per task: the appended labels are the layout's / environment state's object positions (0
+    for other tasks' objects), and replaying the episode's actions in a fresh environment gives
+    `observation()["objects"]` equal to them at every frame (the cube moves, the handle swings)."""
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.sim.env import TaskEnv
+    from rsclviz.train.data import TrainData
+
+    data, _ = generated
+    ds = open_dataset(data)
+    plain = TrainData._numeric(ds, None, 16)
+    oracle = TrainData._numeric(ds, None, 16, oracle=True)
+    st, ep = oracle[0], oracle[4]
+    assert st.shape == (len(plain[0]), 10 + LABEL_DIM)
+    np.testing.assert_array_equal(st[:, :10], plain[0])
+    sl = label_slices()
+    for i in ds.episode_indices:
+        meta, e = ds.episode_meta(i), ds.load_episode(i, images=False)
+        obj = st[ep == i, 10:]
+        own = {"reach": ("target",), "pick_place": ("cube", "place"), "open_door": ("handle",)}[meta["task_name"]]
+        for name, s in sl.items():
+            if name not in own:
+                assert not obj[:, s].any(), (meta["task_name"], name)
+        if meta["task_name"] == "reach":
+            np.testing.assert_allclose(obj[:, sl["target"]], np.broadcast_to(meta["layout"]["target"], (e.length, 3)))
+        if meta["task_name"] == "pick_place":
+            np.testing.assert_array_equal(obj[:, sl["cube"]], e.features["observation.environment_state"][:, 1:4])
+            assert np.ptp(obj[:, sl["cube"]][:, 2]) > 0.02          # the cube is lifted
+        if meta["task_name"] == "open_door":
+            assert np.ptp(obj[:, sl["handle"]], axis=0).max() > 0.02  # the handle swings
+        env = TaskEnv.from_meta(meta, render=False)
+        seen = [env.reset()["objects"]]
+        for a in e.features["action"][:-1]:
+            seen.append(env.step(a)["objects"])
+        np.testing.assert_allclose(np.array(seen), obj, atol=1e-5)
+
+
+def test_an_oracle_model_trains_and_evaluates_and_a_foreign_dataset_is_refused(generated, tmp_path, capsys,
+                                                                                 make_dataset, make_backbone):
+    from rsclviz.evaluate import evaluate
+    from rsclviz.policy import load_policy
+    from rsclviz.train.trainer import train
+
+    data, bb = generated
+    cfg = TrainConfig.for_size("tiny", steps=4, batch_size=8, rscl=False, oracle_objects=True, ckpt_every=4)
+    train(data, bb, tmp_path / "run", cfg, progress=False)
+    pol = load_policy(tmp_path / "run")
+    assert pol.config.oracle_objects and pol.vla.state_dim == 10 + LABEL_DIM
+    r = evaluate(tmp_path / "run", "open_door", episodes=1, workers=1, progress=False, image_size=16)
+    assert r["episodes"] == 1 and r["per_episode"][0]["length"] > 0
+    toml = tmp_path / "oracle.toml"
+    toml.write_text("size = 'tiny'\noracle_objects = true\nsteps = 2\nbatch_size = 8\n")
+    foreign = make_dataset(tmp_path / "foreign")       # a LeRobot dataset not made by the generator
+    fbb = make_backbone(tmp_path / "fbb", foreign)
+    assert main(["train", "--data", str(foreign), "--backbone", str(fbb), "--out", str(tmp_path / "r2"),
+                 "--config", str(toml), "--no-rscl"]) == 2
+    err = capsys.readouterr().err
+    assert "oracle_objects needs a dataset made by `rsclviz generate`" in err and "Traceback" not in err
+    assert main(["train", "--data", str(data), "--backbone", str(bb), "--out", str(tmp_path / "r3"),
+                 "--config", str(toml)]) == 2
+    assert "set rscl = false" in capsys.readouterr().err
