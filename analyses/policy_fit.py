@@ -105,6 +105,7 @@ def main() -> None:
     import torch
 
     from rsclviz.datasets.reader import open_dataset
+    from rsclviz.sim.annotated import label_mask, oracle_objects
     from rsclviz.io import write_json
     from rsclviz.policy import load_policy
 
@@ -130,7 +131,7 @@ def main() -> None:
         res = {"k-NN on state + object positions, held-out episodes":
                knn_r2(np.concatenate([st, obj], 1), true[:, 0], ep)}
         for name, pol in pols.items():
-            seen = np.concatenate([st, obj], 1) if pol.config.oracle_objects else st   # its state
+            seen = np.concatenate([st, oracle_objects(obj, label_mask(task), st)], 1) if pol.config.oracle_objects else st
             pred = policy_chunks(pol, ds, ep, fr, seen, args.samples, args.steps)
             res[f"{name}: one sample"] = r2_per_dim(pred[0], true)
             res[f"{name}: mean of {args.samples}"] = r2_per_dim(pred.mean(0), true)

@@ -36,11 +36,13 @@ def test_oracle_needs_action_only_training():
 
 
 def test_training_states_carry_the_true_objects_and_evaluation_sees_the_same(generated):
-    """Per task: the appended labels are the layout's / environment state's object positions (0
-    for other tasks' objects), and replaying the episode's actions in a fresh environment gives
-    `observation()["objects"]` equal to them at every frame (the cube moves, the handle swings)."""
+    """Per task: the appended vector is each object's position (the layout's target, the
+    environment state's cube, the door's handle) minus the TCP's, 0 for other tasks' objects, and
+    replaying the episode's actions in a fresh environment gives `observation()["objects"]` equal
+    to it at every frame (the cube moves, the handle swings)."""
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.sim.env import TaskEnv
+    from rsclviz.sim.tasks.open_door import handle_pose
     from rsclviz.train.data import TrainData
 
     data, _ = generated
@@ -53,18 +55,22 @@ def test_training_states_carry_the_true_objects_and_evaluation_sees_the_same(gen
     sl = label_slices()
     for i in ds.episode_indices:
         meta, e = ds.episode_meta(i), ds.load_episode(i, images=False)
-        obj = st[ep == i, 10:]
-        own = {"reach": ("target",), "pick_place": ("cube", "place"), "open_door": ("handle",)}[meta["task_name"]]
+        tcp, obj = st[ep == i, :3], st[ep == i, 10:]
+        env_state = e.features["observation.environment_state"]
+        lay, task = meta["layout"], meta["task_name"]
+        if task == "reach":
+            world = {"target": np.broadcast_to(lay["target"], (e.length, 3))}
+        elif task == "pick_place":
+            world = {"cube": env_state[:, 1:4], "place": np.broadcast_to(lay["target_xy"], (e.length, 2))}
+        else:
+            world = {"handle": np.stack([handle_pose(lay, float(a))[0] for a in env_state[:, 0]])}
         for name, s in sl.items():
-            if name not in own:
+            if name in world:
+                n = s.stop - s.start
+                np.testing.assert_allclose(obj[:, s], world[name] - tcp[:, :n], atol=1e-6)
+                assert np.ptp(obj[:, s], axis=0).max() > 0.05      # it changes as the arm moves
+            else:
                 assert not obj[:, s].any(), (meta["task_name"], name)
-        if meta["task_name"] == "reach":
-            np.testing.assert_allclose(obj[:, sl["target"]], np.broadcast_to(meta["layout"]["target"], (e.length, 3)))
-        if meta["task_name"] == "pick_place":
-            np.testing.assert_array_equal(obj[:, sl["cube"]], e.features["observation.environment_state"][:, 1:4])
-            assert np.ptp(obj[:, sl["cube"]][:, 2]) > 0.02          # the cube is lifted
-        if meta["task_name"] == "open_door":
-            assert np.ptp(obj[:, sl["handle"]], axis=0).max() > 0.02  # the handle swings
         env = TaskEnv.from_meta(meta, render=False)
         seen = [env.reset()["objects"]]
         for a in e.features["action"][:-1]:

@@ -67,9 +67,10 @@ class TrainConfig:
     mask_padded_actions: bool = True  # padded steps after the episode end do not count in L_FM
     action_norm: str = "min_max"      # min_max (GR00T: [min, max] -> [-1, 1]) | mean_std (z-score)
     oracle_objects: bool = False      # a diagnostic, not a policy: the state the decoder reads gets
-    #                                   the task objects' true positions appended (annotated.
-    #                                   oracle_state), so success measures the decoder given perfect
-    #                                   perception; needs a generated dataset and rscl = false
+    #                                   the task objects' true positions (relative to the TCP,
+    #                                   annotated.oracle_objects) appended, so success measures the
+    #                                   decoder given perfect perception; needs a generated dataset
+    #                                   and rscl = false
     # -- RS-CL -------------------------------------------------------------------------------
     rscl: bool = True
     tau: float = 0.2

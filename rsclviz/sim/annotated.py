@@ -58,37 +58,45 @@ def label_slices() -> dict[str, slice]:
     return out
 
 
+def label_mask(task: str) -> np.ndarray:
+    """float32 [LABEL_DIM]: 1 on the label slices of `task`'s objects (`LABELS`)."""
+    m = np.zeros(LABEL_DIM, np.float32)
+    for (name, t, _), sl in zip(LABELS, label_slices().values()):
+        m[sl] = float(t == task)
+    return m
+
+
 def object_labels(task: str, layout: dict[str, Any], env_state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Labels float32 [T, LABEL_DIM] and mask [LABEL_DIM] of a trajectory's frames, from its layout
     and `observation.environment_state` [T, 8] (door angle, cube position, cube quaternion)."""
     sl = label_slices()
-    T = len(env_state)
-    y = np.zeros((T, LABEL_DIM), np.float32)
-    m = np.zeros(LABEL_DIM, np.float32)
+    y = np.zeros((len(env_state), LABEL_DIM), np.float32)
     if task == "reach":
         y[:, sl["target"]] = np.asarray(layout["target"], np.float32)
-        m[sl["target"]] = 1
     elif task == "pick_place":
         y[:, sl["cube"]] = env_state[:, 1:4]
         y[:, sl["place"]] = np.asarray(layout["target_xy"], np.float32)
-        m[sl["cube"]] = m[sl["place"]] = 1
     elif task == "open_door":
         y[:, sl["handle"]] = np.stack([handle_pose(layout, float(a))[0] for a in env_state[:, 0]])
-        m[sl["handle"]] = 1
     else:
         raise RsclvizError(f"no object labels for task {task!r}")
-    return y, m
+    return y, label_mask(task)
 
 
-def oracle_state(task: str, layout: dict[str, Any], state: np.ndarray, env_state: np.ndarray) -> np.ndarray:
-    """The perception oracle's state float32 [T, S + LABEL_DIM]: the proprioceptive state [T, S]
-    with the task objects' true positions appended (`object_labels`; 0 for the objects of other
-    tasks). What a model trained with `TrainConfig.oracle_objects` reads in training (from a
-    generated dataset's layouts and `observation.environment_state`) and in evaluation (from
-    `TaskEnv.observation()["objects"]`): a diagnostic of the action decoder given perfect
-    perception, not a deployable policy."""
-    labels, _ = object_labels(task, layout, np.asarray(env_state, np.float32).reshape(len(state), -1))
-    return np.concatenate([np.asarray(state, np.float32).reshape(len(state), -1), labels], axis=1)
+def oracle_objects(labels: np.ndarray, mask: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """What a perception-oracle model (`TrainConfig.oracle_objects`) reads beside the state: each
+    task object's true position relative to the TCP, float32 [T, LABEL_DIM] (object - TCP in
+    world axes; the place target's xy - TCP xy), 0 for the objects of other tasks.
+
+    From `object_labels`' labels [T, LABEL_DIM] and mask [LABEL_DIM] and the states [T, S] (TCP
+    position first). Relative, not world, coordinates: the same information given the state, but
+    every coordinate passes through 0 where the gripper meets the object, so the 0 of an absent
+    object lies inside each dimension's range and min-max normalisation keeps a few centimetres
+    visible (world coordinates with 0 for absent objects squeezed the reach target's height into
+    a fifth of [-1, 1]; measured 2026-12-22, the policy then stalled 4-10 cm off in z)."""
+    tcp_dim = np.concatenate([np.arange(n) for _, _, n in LABELS])       # x, y, z | x, y, z | x, y | ...
+    state = np.asarray(state, np.float32).reshape(len(labels), -1)
+    return ((np.asarray(labels, np.float32) - state[:, tcp_dim]) * np.asarray(mask, np.float32)).astype(np.float32)
 
 
 def object_points(labels: np.ndarray) -> np.ndarray:

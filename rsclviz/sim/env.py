@@ -109,15 +109,16 @@ class TaskEnv:
 
     def observation(self) -> dict[str, np.ndarray]:
         """state [10], joints [9] (arm 7 + fingers 2), env_state [8] (float64), objects
-        [LABEL_DIM] (float32: the task objects' true positions, `annotated.object_labels`; only a
-        perception-oracle model, `TrainConfig.oracle_objects`, reads them)."""
-        from rsclviz.sim.annotated import object_labels   # lazy: annotated imports this module
+        [LABEL_DIM] (float32: the task objects' true positions relative to the TCP,
+        `annotated.oracle_objects`; only a perception-oracle model reads them)."""
+        from rsclviz.sim.annotated import object_labels, oracle_objects   # lazy: annotated imports env
 
-        env_state = self.task.env_state(self.model, self.data)
-        return {"state": state_vector(self.model, self.data),
+        state, env_state = state_vector(self.model, self.data), self.task.env_state(self.model, self.data)
+        labels, mask = object_labels(self.task.name, self.layout, env_state[None].astype(np.float32))
+        return {"state": state,
                 "joints": self.data.qpos[:arm.N_JOINTS].copy(),
                 "env_state": env_state,
-                "objects": object_labels(self.task.name, self.layout, env_state[None].astype(np.float32))[0][0]}
+                "objects": oracle_objects(labels, mask, state[None])[0]}
 
     def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
         """Apply one 7-d action for one control step (1/20 s); returns the new observation."""

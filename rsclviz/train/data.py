@@ -116,12 +116,13 @@ class TrainData:
 
 def _oracle_states(ds, i: int, ep, st: np.ndarray) -> np.ndarray:
     """Episode i's states [T, 10] -> [T, 10 + LABEL_DIM] with its task objects' true positions
-    (`rsclviz.sim.annotated.oracle_state`, from the generator's episode metadata)."""
-    from rsclviz.sim.annotated import TASKS, oracle_state
+    relative to the TCP (`rsclviz.sim.annotated.oracle_objects`, from the generator's metadata)."""
+    from rsclviz.sim.annotated import TASKS, object_labels, oracle_objects
 
     meta = ds.episode_meta(i)
     env = ep.features.get("observation.environment_state")
     if meta.get("task_name") not in TASKS or "layout" not in meta or env is None:
         raise RsclvizError(f"{ds.root}: oracle_objects needs a dataset made by `rsclviz generate` "
                            f"(episode {i} has no task layout or environment state)")
-    return oracle_state(meta["task_name"], meta["layout"], st, env)
+    labels, mask = object_labels(meta["task_name"], meta["layout"], np.asarray(env, np.float32).reshape(len(st), -1))
+    return np.concatenate([st, oracle_objects(labels, mask, st)], axis=1)
