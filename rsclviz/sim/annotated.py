@@ -89,11 +89,14 @@ def oracle_objects(labels: np.ndarray, mask: np.ndarray, state: np.ndarray) -> n
     world axes; the place target's xy - TCP xy), 0 for the objects of other tasks.
 
     From `object_labels`' labels [T, LABEL_DIM] and mask [LABEL_DIM] and the states [T, S] (TCP
-    position first). Relative, not world, coordinates: the same information given the state, but
-    every coordinate passes through 0 where the gripper meets the object, so the 0 of an absent
-    object lies inside each dimension's range and min-max normalisation keeps a few centimetres
-    visible (world coordinates with 0 for absent objects squeezed the reach target's height into
-    a fifth of [-1, 1]; measured 2026-12-22, the policy then stalled 4-10 cm off in z)."""
+    position first). Relative, not world, coordinates: the same information given the state, what
+    the experts act on (goal - TCP), and every coordinate passes through 0 where the gripper meets
+    the object, so the 0 of an absent object lies inside each dimension's range. Measured
+    2026-12-22 (paper preset, 1600 steps, seed 0, reach / open_door / pick_place of 20): world
+    coordinates with 0 for absent objects, which squeezes the reach target's height into a fifth
+    of its normalised range, 14 / 5 / 3 (the reach misses stall 4-10 cm off, mostly in z; 19 / 14
+    / 8 after 3x the steps); world coordinates with absent objects at their range's midpoint
+    20 / 8 / 5; relative 20 / 14 / 9 (README, Status)."""
     tcp_dim = np.concatenate([np.arange(n) for _, _, n in LABELS])       # x, y, z | x, y, z | x, y | ...
     state = np.asarray(state, np.float32).reshape(len(labels), -1)
     return ((np.asarray(labels, np.float32) - state[:, tcp_dim]) * np.asarray(mask, np.float32)).astype(np.float32)
