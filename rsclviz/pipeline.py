@@ -98,6 +98,9 @@ class PipelineConfig:
                 raise RsclvizError(f"train_settings: {', '.join(sorted(fixed))} "
                                    f"{'is' if len(fixed) == 1 else 'are'} set by the pipeline"
                                    + (" (choose it with `rscl_reductions`)" if "rscl_reduction" in fixed else ""))
+            if dict(self.train_settings).get("oracle_objects"):
+                raise RsclvizError("train_settings: oracle_objects is an action-only diagnostic the "
+                                   "pipeline does not run (it trains RS-CL models too): use `rsclviz train`")
             TrainConfig.for_size(self.size, **dict(self.train_settings))  # checked before any work
         if not self.seeds:
             raise RsclvizError("seeds: give at least one seed")

@@ -72,6 +72,11 @@ def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = No
         raise RsclvizError(f"{p / CONFIG}: cannot build the model it describes ({one_line(e)})") from None
     load_weights(vla, p / MODEL)
     vla.eval()
+    if cfg.oracle_objects:   # the state it reads: 10 proprioceptive dims + the oracle's objects
+        from rsclviz.sim.annotated import LABEL_DIM
+        if vla.state_dim != 10 + LABEL_DIM:
+            raise RsclvizError(f"{p / CONFIG}: oracle_objects with a {vla.state_dim}-d state "
+                               f"(expected {10 + LABEL_DIM}: 10 proprioceptive + {LABEL_DIM} object dims)")
     if backbone is None:
         run = p if (p / "checkpoints").is_dir() or (p / "backbone").is_dir() else p.parent.parent
         local = run / "backbone"

@@ -4,13 +4,15 @@ the environment), and the option refuses what it cannot mean."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from rsclviz.cli import main
 from rsclviz.errors import RsclvizError
 from rsclviz.model.config import TrainConfig
-from rsclviz.sim.annotated import LABEL_DIM, label_slices
+from rsclviz.sim.annotated import LABEL_DIM, TASKS, label_slices
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +55,7 @@ def test_training_states_carry_the_true_objects_and_evaluation_sees_the_same(gen
     assert st.shape == (len(plain[0]), 10 + LABEL_DIM)
     np.testing.assert_array_equal(st[:, :10], plain[0])
     sl = label_slices()
+    assert {ds.episode_meta(i)["task_name"] for i in ds.episode_indices} == set(TASKS)
     for i in ds.episode_indices:
         meta, e = ds.episode_meta(i), ds.load_episode(i, images=False)
         tcp, obj = st[ep == i, :3], st[ep == i, 10:]
@@ -79,9 +82,12 @@ def test_training_states_carry_the_true_objects_and_evaluation_sees_the_same(gen
 
 
 def test_an_oracle_model_trains_and_evaluates_and_a_foreign_dataset_is_refused(generated, tmp_path, capsys,
-                                                                                 make_dataset, make_backbone):
-    from rsclviz.evaluate import evaluate
-    from rsclviz.policy import load_policy
+                                                                                 make_dataset, make_backbone,
+                                                                                 monkeypatch):
+    from rsclviz.evaluate import checkpoint_policy, evaluate
+    from rsclviz.pipeline import PipelineConfig
+    from rsclviz.policy import Policy, load_policy
+    from rsclviz.sim.env import TaskEnv
     from rsclviz.train.trainer import train
 
     data, bb = generated
@@ -91,6 +97,26 @@ def test_an_oracle_model_trains_and_evaluates_and_a_foreign_dataset_is_refused(g
     assert pol.config.oracle_objects and pol.vla.state_dim == 10 + LABEL_DIM
     r = evaluate(tmp_path / "run", "open_door", episodes=1, workers=1, progress=False, image_size=16)
     assert r["episodes"] == 1 and r["per_episode"][0]["length"] > 0
+    # what the evaluation's policy hands the decoder: the state, then the environment's objects
+    seen, predict = [], Policy.predict
+    monkeypatch.setattr(Policy, "predict", lambda self, tokens, state, seed=0, noise=None:
+                        seen.append(state.clone()) or predict(self, tokens, state, seed, noise))
+    env = TaskEnv("pick_place", 0, 0, 5, image_size=16)
+    obs = env.reset()
+    chunks = checkpoint_policy(tmp_path / "run")([env.render()], [obs], [env.instruction], [(5, 0)])
+    env.close()
+    assert obs["objects"].any() and chunks[0].shape == (16, 7)
+    np.testing.assert_allclose(seen[0][0].numpy(), np.concatenate([obs["state"], obs["objects"]]), rtol=1e-6)
+    # a config that says oracle_objects for a model with a plain state is refused in one line
+    plain = tmp_path / "plain"
+    train(data, bb, plain, cfg.replace(oracle_objects=False), progress=False)
+    info = json.loads((plain / "config.json").read_text())
+    info["config"]["oracle_objects"] = True
+    (plain / "config.json").write_text(json.dumps(info))
+    with pytest.raises(RsclvizError, match="oracle_objects with a 10-d state"):
+        load_policy(plain)
+    with pytest.raises(RsclvizError, match="oracle_objects is an action-only diagnostic the pipeline does not run"):
+        PipelineConfig(train_settings=(("oracle_objects", True),))
     toml = tmp_path / "oracle.toml"
     toml.write_text("size = 'tiny'\noracle_objects = true\nsteps = 2\nbatch_size = 8\n")
     foreign = make_dataset(tmp_path / "foreign")       # a LeRobot dataset not made by the generator

@@ -57,6 +57,8 @@ class TrainData:
     def _numeric(ds, order: list[tuple[int, int]] | None, horizon: int, oracle: bool = False):
         states, actions, chunk, valid, episode, frame = [], [], [], [], [], []
         at = 0
+        if oracle:
+            check_oracle_dataset(ds)
         for i in ds.episode_indices:
             ep = ds.load_episode(i, images=False)
             for key in (STATE_KEY, ACTION_KEY):
@@ -114,15 +116,27 @@ class TrainData:
                 "next_action": torch.from_numpy(self.actions[rows])}
 
 
+def check_oracle_dataset(ds) -> None:
+    """Refuse (one line) a dataset whose episodes lack the generator's task layouts or the
+    environment state, which `oracle_objects` reads. Metadata only, so the trainer runs it before
+    any frame is encoded."""
+    from rsclviz.sim.annotated import TASKS
+
+    has_env = "observation.environment_state" in ds.features
+    for i in ds.episode_indices:
+        meta = ds.episode_meta(i)
+        if not has_env or meta.get("task_name") not in TASKS or "layout" not in meta:
+            raise RsclvizError(f"{ds.root}: oracle_objects needs a dataset made by `rsclviz generate` "
+                               f"(episode {i} has no task layout or environment state)")
+
+
 def _oracle_states(ds, i: int, ep, st: np.ndarray) -> np.ndarray:
     """Episode i's states [T, 10] -> [T, 10 + LABEL_DIM] with its task objects' true positions
-    relative to the TCP (`rsclviz.sim.annotated.oracle_objects`, from the generator's metadata)."""
-    from rsclviz.sim.annotated import TASKS, object_labels, oracle_objects
+    relative to the TCP (`rsclviz.sim.annotated.oracle_objects`, from the generator's metadata;
+    `check_oracle_dataset` has passed)."""
+    from rsclviz.sim.annotated import object_labels, oracle_objects
 
     meta = ds.episode_meta(i)
-    env = ep.features.get("observation.environment_state")
-    if meta.get("task_name") not in TASKS or "layout" not in meta or env is None:
-        raise RsclvizError(f"{ds.root}: oracle_objects needs a dataset made by `rsclviz generate` "
-                           f"(episode {i} has no task layout or environment state)")
-    labels, mask = object_labels(meta["task_name"], meta["layout"], np.asarray(env, np.float32).reshape(len(st), -1))
+    env = np.asarray(ep.features["observation.environment_state"], np.float32).reshape(len(st), -1)
+    labels, mask = object_labels(meta["task_name"], meta["layout"], env)
     return np.concatenate([st, oracle_objects(labels, mask, st)], axis=1)

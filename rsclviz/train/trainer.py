@@ -48,7 +48,7 @@ from rsclviz.progress import make_progress
 from rsclviz.train import checkpoint as ckpt
 from rsclviz.train.augment import cutoff
 from rsclviz.train.cache import FeatureCache
-from rsclviz.train.data import TrainData, global_rows
+from rsclviz.train.data import TrainData, check_oracle_dataset, global_rows
 from rsclviz.train.distributed import DistInfo, all_reduce_sum, barrier, gather_keep_grad, init_from_env
 from rsclviz.train.rscl import rscl_loss, soft_targets
 from rsclviz.train.schedule import lambda_at, lr_at
@@ -228,6 +228,8 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
     n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
     if n_frames < cfg.batch_size:
         raise RsclvizError(f"{ds.root}: {n_frames} frames, fewer than the batch_size {cfg.batch_size}")
+    if cfg.oracle_objects:
+        check_oracle_dataset(ds)   # before the frames are encoded
     if not use_cache:
         return (ds, bb, TrainData.from_backbone(ds, bb, cfg.horizon, cfg.oracle_objects),
                 {"path": None, "status": "disabled (re-encoding every batch)"})
