@@ -71,6 +71,11 @@ class TrainConfig:
     #                                   annotated.oracle_objects) appended, so success measures the
     #                                   decoder given perfect perception; needs a generated dataset
     #                                   and rscl = false
+    perceived_objects: bool = False   # the state the decoder reads gets the frozen backbone's own
+    #                                   estimates of the task objects (its grounding head,
+    #                                   rsclviz.model.readout) relative to the TCP appended: the
+    #                                   oracle's coding, from the frames alone; needs a grounding
+    #                                   backbone with its head
     # -- RS-CL -------------------------------------------------------------------------------
     rscl: bool = True
     tau: float = 0.2
@@ -152,8 +157,11 @@ class TrainConfig:
         check_choice("augmentation", self.augmentation, AUGMENTATIONS, w)
         check_choice("lambda_schedule", self.lambda_schedule, LAMBDA_SCHEDULES, w)
         check_choice("action_norm", self.action_norm, ACTION_NORMS, w)
-        for name in ("rscl", "mask_padded_actions", "oracle_objects"):
+        for name in ("rscl", "mask_padded_actions", "oracle_objects", "perceived_objects"):
             check_bool(name, getattr(self, name), w)
+        if self.oracle_objects and self.perceived_objects:
+            bad("oracle_objects (true positions) and perceived_objects (the backbone's estimates) "
+                "exclude each other")
         if self.oracle_objects and self.rscl:
             bad("oracle_objects is an action-only diagnostic (RS-CL's soft targets are defined on the "
                 "proprioceptive state): set rscl = false (--no-rscl)")

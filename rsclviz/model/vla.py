@@ -8,6 +8,10 @@ DiT action decoder D_theta(h, state, noisy chunk, timestep) trained with flow ma
 
 States and actions enter the model min-max normalised to [-1, 1] (`state_norm`, `action_norm`,
 whose statistics are saved in the state dict); `predict` returns un-normalised actions.
+With a `readout` (`TrainConfig.perceived_objects`) the decoder's state token also reads the
+backbone's own object estimates relative to the TCP (`rsclviz.model.readout`), normalised by
+`object_norm`: `decoder_state(tokens, state)` is what the DiT sees; callers pass the raw
+proprioceptive state as always.
 The frozen backbone is not a submodule: its tokens come from `Backbone.encode` or the feature
 cache (`rsclviz.train.cache`), so `vla.state_dict()` holds exactly the trained parts.
 """
@@ -26,20 +30,36 @@ from rsclviz.model.dit import ActionDecoder
 from rsclviz.model.flow import euler_sample, fm_loss, interpolate, time_bucket
 from rsclviz.model.normalize import MinMax
 from rsclviz.model.projector import Projector
+from rsclviz.model.readout import ObjectReadout
 
 
 class VLA(nn.Module):
     def __init__(self, cfg: TrainConfig, d_cond: int, state_min: Any, state_max: Any,
-                 action_min: Any, action_max: Any):
+                 action_min: Any, action_max: Any, readout: ObjectReadout | None = None,
+                 object_min: Any = None, object_max: Any = None):
+        """`readout` with `object_min` / `object_max` [O]: the range of its outputs over the
+        training frames (perceived_objects)."""
         super().__init__()
         self.cfg = cfg
         self.state_norm = MinMax(torch.as_tensor(state_min), torch.as_tensor(state_max))
         self.action_norm = MinMax(torch.as_tensor(action_min), torch.as_tensor(action_max))
         self.state_dim, self.action_dim = self.state_norm.dim, self.action_norm.dim
         self.d_cond = d_cond
+        self.readout = readout
+        self.object_norm = (MinMax(torch.as_tensor(object_min), torch.as_tensor(object_max))
+                            if readout is not None else None)
         self.adapter = Adapter(d_cond, cfg.adapter_layers, cfg.adapter_heads, cfg.adapter_mlp_ratio)
         self.projector = Projector(d_cond, cfg.projector_hidden, cfg.projection_dim)
-        self.dit = ActionDecoder(cfg, d_cond, self.state_dim, self.action_dim)
+        extra = readout.dim if readout is not None else 0
+        self.dit = ActionDecoder(cfg, d_cond, self.state_dim + extra, self.action_dim)
+
+    def decoder_state(self, tokens: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Raw states [B, S] (and the tokens [B, N, d] a readout reads) -> the normalised state
+        the decoder reads [B, S (+ O)]."""
+        state_n = self.state_norm(state)
+        if self.readout is None:
+            return state_n
+        return torch.cat([state_n, self.object_norm(self.readout(tokens, state))], dim=1)
 
     # -- representations ------------------------------------------------------------------------
     def embed(self, tokens: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -67,7 +87,7 @@ class VLA(nn.Module):
         """Action chunk [B, H, A] (raw units unless `normalized`) from tokens and raw states [B, S],
         integrated from `noise` [B, H, A] (default: standard normal from `generator`)."""
         h, _ = self.adapter(tokens)
-        state_n = self.state_norm(state)
+        state_n = self.decoder_state(tokens, state)
         if noise is None:
             noise = torch.randn(tokens.shape[0], self.cfg.horizon, self.action_dim, generator=generator)
         elif noise.shape != (tokens.shape[0], self.cfg.horizon, self.action_dim):
@@ -80,14 +100,24 @@ class VLA(nn.Module):
     # -- bookkeeping ----------------------------------------------------------------------------
     def param_counts(self) -> dict[str, int]:
         n = lambda m: sum(p.numel() for p in m.parameters() if p.requires_grad)  # noqa: E731
+        # (a readout holds buffers only: frozen, not counted)
         return {"adapter": n(self.adapter), "projector": n(self.projector), "dit": n(self.dit),
                 "total": n(self)}
 
     def meta(self) -> dict[str, Any]:
         """Constructor arguments other than the config (saved in config.json)."""
-        return {"d_cond": self.d_cond, "state_dim": self.state_dim, "action_dim": self.action_dim}
+        m: dict[str, Any] = {"d_cond": self.d_cond, "state_dim": self.state_dim, "action_dim": self.action_dim}
+        if self.readout is not None:
+            ro = self.readout
+            m["readout"] = {"n_tokens": ro.n_tokens, "image_slice": list(ro.image_slice), "dim": ro.dim}
+        return m
 
     @classmethod
     def from_meta(cls, cfg: TrainConfig, meta: dict[str, Any]) -> "VLA":
         z_s, z_a = torch.zeros(meta["state_dim"]), torch.zeros(meta["action_dim"])
-        return cls(cfg, meta["d_cond"], z_s, z_s, z_a, z_a)   # statistics come with the weights
+        ro, z_o = None, None
+        if meta.get("readout") is not None:   # shapes only: the head's tensors come with the weights
+            r = meta["readout"]
+            ro = ObjectReadout(int(r["n_tokens"]), tuple(r["image_slice"]), meta["d_cond"], int(r["dim"]))
+            z_o = torch.zeros(ro.dim)
+        return cls(cfg, meta["d_cond"], z_s, z_s, z_a, z_a, ro, z_o, z_o)   # statistics come with the weights

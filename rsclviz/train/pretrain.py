@@ -503,15 +503,24 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
                        "render_s": round(t_render, 1), "heldout_scenes": int(len(np.unique(fr.episode[val]))),
                        "heldout_error": errors, **({"heldout_detection_px": detection} if detection else {}),
                        **({"heldout_keypoint_px": keypoint_px} if keypoint_px else {})})
-    save_head(head, mu, Path(out) / HEAD)
+    save_head(head, mu, Path(out) / HEAD, backbone_sha256=model.fingerprint)
     return summary
 
 
-def save_head(head: nn.Linear, mu: torch.Tensor, path: Path) -> None:
+def save_head(head: nn.Linear, mu: torch.Tensor, path: Path, backbone_sha256: str = "") -> None:
+    """The head's tensors, and the sha256 of the backbone weights it reads (`head_backbone`)."""
     state = {"weight": head.weight.detach().contiguous(), "bias": head.bias.detach().contiguous(),
              "mean": mu.float().contiguous(), "scale": torch.tensor([LABEL_SCALE])}
     with atomic_path(path, suffix=".safetensors") as tmp:
-        save_file(state, str(tmp), metadata={"format": "rsclviz-grounding-head"})
+        save_file(state, str(tmp), metadata={"format": "rsclviz-grounding-head", "backbone_sha256": backbone_sha256})
+
+
+def head_backbone(path: str | os.PathLike) -> str:
+    """The sha256 of the backbone weights a saved head was trained on ("" if not recorded)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return (f.metadata() or {}).get("backbone_sha256", "")
 
 
 def load_head(path: str | os.PathLike) -> tuple[nn.Linear, torch.Tensor, float]:

@@ -38,17 +38,20 @@ import torch.nn as nn
 
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
-from rsclviz.io import atomic_dir, atomic_path, check_output_dir, removed_on_failure, write_json, write_text
+from rsclviz.io import (atomic_dir, atomic_path, check_output_dir, check_safetensors, removed_on_failure,
+                        write_json, write_text)
 from rsclviz.model.backbone import load_backbone
 from rsclviz.model.config import TrainConfig
 from rsclviz.model.flow import sample_time
 from rsclviz.model.normalize import MinMax
+from rsclviz.model.readout import ObjectReadout
 from rsclviz.model.vla import VLA
 from rsclviz.progress import make_progress
 from rsclviz.train import checkpoint as ckpt
 from rsclviz.train.augment import cutoff
 from rsclviz.train.cache import FeatureCache
 from rsclviz.train.data import TrainData, check_oracle_dataset, global_rows
+from rsclviz.train.pretrain import HEAD, head_backbone, load_head
 from rsclviz.train.distributed import DistInfo, all_reduce_sum, barrier, gather_keep_grad, init_from_env
 from rsclviz.train.rscl import rscl_loss, soft_targets
 from rsclviz.train.schedule import lambda_at, lr_at
@@ -142,7 +145,7 @@ def _train(data, backbone, out, cfg, resume, cache_dir, progress, callback, use_
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)   # the model's initial weights
     ds, bb, tdata, cache_info = _training_data(data, backbone, cfg, cache_dir, use_cache, dist, progress)
-    vla = _model(ds, bb, cfg, tdata)
+    vla = _model(ds, bb, cfg, tdata, backbone)
     opt, names = make_optimizer(vla, cfg)
     start = int(ckpt.load_training_state(ck_dir, vla, opt)["step"]) if ck_dir is not None else 0
     config_json = {"format": ckpt.FORMAT, "config": cfg.to_json(), "model": vla.meta(),
@@ -230,6 +233,8 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
         raise RsclvizError(f"{ds.root}: {n_frames} frames, fewer than the batch_size {cfg.batch_size}")
     if cfg.oracle_objects:
         check_oracle_dataset(ds)   # before the frames are encoded
+    if cfg.perceived_objects:
+        object_readout(backbone, bb, len(ds.cameras))   # refused before the frames are encoded
     if not use_cache:
         return (ds, bb, TrainData.from_backbone(ds, bb, cfg.horizon, cfg.oracle_objects),
                 {"path": None, "status": "disabled (re-encoding every batch)"})
@@ -243,10 +248,12 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
             {"path": os.fspath(cache.path), "key": cache.key, "status": cache.status})
 
 
-def _model(ds, bb, cfg: TrainConfig, tdata: TrainData) -> VLA:
+def _model(ds, bb, cfg: TrainConfig, tdata: TrainData, backbone=None) -> VLA:
     """A new VLA for the backbone's width, normalising with the dataset's state range (and, with
     `oracle_objects`, the training frames' range of the appended object positions) and its action
-    range (`action_norm` min_max) or mean and std (mean_std)."""
+    range (`action_norm` min_max) or mean and std (mean_std). With `perceived_objects`, the
+    backbone directory's grounding head becomes the model's frozen `ObjectReadout`, normalised by
+    the range of its estimates over the training frames."""
     st, ac = ds.stats or {}, ds.stats or {}
     if "observation.state" not in st or "action" not in ac:
         raise RsclvizError(f"{ds.root}: meta/stats.json lacks observation.state / action statistics")
@@ -259,7 +266,50 @@ def _model(ds, bb, cfg: TrainConfig, tdata: TrainData) -> VLA:
     if cfg.oracle_objects:
         extra = tdata.states[:, len(s_lo):]
         s_lo, s_hi = [*s_lo, *extra.min(0).tolist()], [*s_hi, *extra.max(0).tolist()]
-    return VLA(cfg, bb.d, s_lo, s_hi, a_lo, a_hi)
+    if not cfg.perceived_objects:
+        return VLA(cfg, bb.d, s_lo, s_hi, a_lo, a_hi)
+    ro = object_readout(backbone, bb, len(ds.cameras))
+    o_lo, o_hi = readout_range(ro, tdata)
+    return VLA(cfg, bb.d, s_lo, s_hi, a_lo, a_hi, ro, o_lo, o_hi)
+
+
+def object_readout(backbone, bb, n_views: int) -> ObjectReadout:
+    """The grounding head saved next to a native backbone (`pretrain-backbone --objective
+    grounding`) as a frozen readout of the backbone's image tokens, relative to the TCP (the
+    first three state dimensions, as in rsclviz datasets)."""
+    from rsclviz.sim.annotated import LABELS   # lazy: rsclviz.sim loads mujoco
+
+    path = Path(backbone) / HEAD if backbone is not None else None
+    if bb.kind != "native" or path is None or not path.is_file():
+        raise RsclvizError(f"perceived_objects needs a grounding backbone with its head "
+                           f"({path or 'BACKBONE/' + HEAD}; `rsclviz pretrain-backbone --objective grounding`)")
+    check_safetensors(path)
+    sha = head_backbone(path)
+    if sha and sha != bb.fingerprint:
+        raise RsclvizError(f"{path}: this head was trained on other backbone weights than {backbone}")
+    try:
+        head, mean, scale = load_head(path)
+    except (KeyError, RuntimeError, IndexError) as e:
+        raise RsclvizError(f"{path}: not a grounding head ({e})") from None
+    text_slice, _ = bb.layout(n_views)
+    n = bb.num_tokens(n_views)
+    tcp_dim = torch.cat([torch.arange(k) for _, _, k in LABELS])
+    try:
+        return ObjectReadout.from_head(head.weight, head.bias, mean, scale, n, (text_slice[1], n), bb.d, tcp_dim)
+    except ValueError as e:
+        raise RsclvizError(f"{path}: {e} (a head from another backbone?)") from None
+
+
+def readout_range(ro: ObjectReadout, tdata: TrainData, chunk: int = 1024) -> tuple[list[float], list[float]]:
+    """Per-dimension min and max of the readout's estimates over every training frame."""
+    lo = torch.full((ro.dim,), float("inf"))
+    hi = torch.full((ro.dim,), float("-inf"))
+    with torch.no_grad():
+        for a in range(0, len(tdata), chunk):
+            rows = np.arange(a, min(a + chunk, len(tdata)))
+            est = ro(tdata.tokens_fn(rows), torch.from_numpy(tdata.states[rows]))
+            lo, hi = torch.minimum(lo, est.min(0).values), torch.maximum(hi, est.max(0).values)
+    return lo.tolist(), hi.tolist()
 
 
 def _prepare_out(out: Path, backbone, bb, start: int) -> list[dict]:
@@ -333,7 +383,7 @@ def _step(step: int, model: nn.Module, vla: VLA, opt, tdata: TrainData, cfg: Tra
     s = sample_time(cfg.batch_size, np_rng, cfg.noise_beta_alpha, cfg.noise_beta_beta,
                     cfg.noise_s)[lo:lo + local_b]
     noise = torch.randn(cfg.batch_size, cfg.horizon, vla.action_dim, generator=g_noise)[lo:lo + local_b]
-    state_n = vla.state_norm(b["state"])
+    state_n = vla.decoder_state(b["tokens"], b["state"])
     actions_n = vla.action_norm(b["actions"])
     aug = None
     if cfg.rscl:

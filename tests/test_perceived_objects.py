@@ -1,0 +1,130 @@
+"""Perceived objects (`TrainConfig.perceived_objects`): the decoder's state gets the frozen
+grounding backbone's own object estimates relative to the TCP, computed from the tokens the model
+is conditioned on; the readout is the saved head, frozen, and the option refuses what it cannot
+mean."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rsclviz.cli import main
+from rsclviz.errors import RsclvizError
+from rsclviz.model.config import TrainConfig
+from rsclviz.sim.annotated import LABEL_DIM, label_slices
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    """Three generated episodes (one per task, 16 x 16 frames), a tiny grounding backbone (with its
+    head) and a tiny SimCLR backbone (without) on them."""
+    from rsclviz.sim.generate import generate
+    from rsclviz.sim.plan import make_args
+    from rsclviz.train.pretrain import pretrain_backbone
+
+    root = tmp_path_factory.mktemp("perceived")
+    data = root / "data"
+    generate(data, make_args(preset=None, episodes=3, tasks="reach,open_door,pick_place", families="0",
+                             image_size=16, seed=0, replay_from=None, expert="feedback"),
+             workers=1, progress=False)
+    pretrain_backbone(data, root / "gbb", size="tiny", steps=3, batch_size=16, scenes=6, objective="grounding",
+                      workers=1, progress=False)
+    pretrain_backbone(data, root / "sbb", size="tiny", steps=2, batch_size=16, progress=False)
+    return data, root / "gbb", root / "sbb"
+
+
+def _frames(data, n: int = 6):
+    from rsclviz.datasets.reader import open_dataset
+
+    ds = open_dataset(data)
+    i = ds.episode_indices[0]
+    e = ds.load_episode(i, images=True)
+    imgs = np.stack([np.stack([e.images[c][t] for c in ds.cameras]) for t in range(n)])
+    return ds, imgs, np.array(e.features["observation.state"][:n], np.float32), e.task
+
+
+def test_the_readout_is_the_grounding_head_on_the_frames_minus_the_tcp(generated):
+    """Two paths: the readout on the conditioning tokens (text, image tokens and position code, as
+    the cache holds them) and the saved head on the backbone's image tokens of the same frames;
+    each label coordinate is taken relative to the TCP's matching axis; the instruction does not
+    move the estimates."""
+    from rsclviz.model.backbone import load_backbone, preprocess
+    from rsclviz.train.pretrain import HEAD, image_features, load_head
+    from rsclviz.train.trainer import object_readout
+
+    data, gbb, _ = generated
+    ds, imgs, state, task = _frames(data)
+    bb = load_backbone(gbb)
+    bb.set_cameras(ds.cameras)
+    ro = object_readout(gbb, bb, len(ds.cameras))
+    tokens = bb.encode(imgs, [task] * len(imgs)).tokens
+    head, mean, scale = load_head(gbb / HEAD)
+    x = preprocess(torch.from_numpy(imgs).flatten(0, 1), bb.cfg.image_size).reshape(
+        len(imgs), len(ds.cameras), 3, bb.cfg.image_size, bb.cfg.image_size)
+    with torch.no_grad():
+        world = head(image_features(bb, x)) * scale + mean
+    torch.testing.assert_close(ro.positions(tokens), world, rtol=1e-4, atol=1e-5)
+    rel = ro(tokens, torch.from_numpy(state))
+    for name, sl in label_slices().items():
+        n = sl.stop - sl.start
+        torch.testing.assert_close(rel[:, sl], world[:, sl] - torch.from_numpy(state[:, :n]), rtol=1e-4, atol=1e-5)
+    other = bb.encode(imgs, ["a different instruction entirely"] * len(imgs)).tokens
+    assert not torch.equal(other, tokens)
+    torch.testing.assert_close(ro.positions(other), ro.positions(tokens))
+
+
+def test_a_perceived_model_trains_with_rscl_reloads_and_evaluates(generated, tmp_path, monkeypatch):
+    from rsclviz.evaluate import checkpoint_policy, evaluate
+    from rsclviz.policy import Policy, load_policy
+    from rsclviz.sim.env import TaskEnv
+    from rsclviz.train.pretrain import HEAD, load_head
+    from rsclviz.train.trainer import train
+
+    data, gbb, _ = generated
+    cfg = TrainConfig.for_size("tiny", steps=4, batch_size=8, perceived_objects=True, ckpt_every=4)
+    s = train(data, gbb, tmp_path / "run", cfg, progress=False)
+    assert s["last"]["rscl"] is not None and np.isfinite(s["last"]["loss"])
+    info = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert info["model"]["readout"]["dim"] == LABEL_DIM and info["model"]["state_dim"] == 10
+    pol = load_policy(tmp_path / "run")
+    assert pol.vla.readout is not None and pol.vla.dit.state_encoder[0].in_features == 10 + LABEL_DIM
+    head, mean, _ = load_head(gbb / HEAD)
+    torch.testing.assert_close(pol.vla.readout.weight, head.weight.detach())   # frozen through training
+    torch.testing.assert_close(pol.vla.readout.mean, mean)
+    lo, hi = pol.vla.object_norm.lo, pol.vla.object_norm.hi
+    assert (hi > lo).all()                                                 # the estimates' training range
+    # the reloaded policy predicts what the trained model does
+    _, imgs, state, task = _frames(data, 2)
+    tokens = pol.encode(imgs, [task] * 2)
+    noise = torch.randn(2, cfg.horizon, 7, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(pol.predict(tokens, torch.from_numpy(state), noise=noise),
+                               s["vla"].predict(tokens, torch.from_numpy(state), noise=noise))
+    # the evaluation hands the model the proprioceptive state only (the objects come from the frames)
+    seen, predict = [], Policy.predict
+    monkeypatch.setattr(Policy, "predict", lambda self, tokens, state, seed=0, noise=None:
+                        seen.append(state.clone()) or predict(self, tokens, state, seed, noise))
+    env = TaskEnv("reach", 0, 0, 5, image_size=16)
+    obs = env.reset()
+    chunks = checkpoint_policy(tmp_path / "run")([env.render()], [obs], [env.instruction], [(5, 0)])
+    env.close()
+    assert chunks[0].shape == (16, 7)
+    np.testing.assert_allclose(seen[0][0].numpy(), obs["state"], rtol=1e-6)
+    monkeypatch.undo()
+    r = evaluate(tmp_path / "run", "reach", episodes=1, workers=1, progress=False, image_size=16)
+    assert r["episodes"] == 1 and r["per_episode"][0]["length"] > 0
+
+
+def test_perceived_objects_refuses_a_backbone_without_a_head_and_the_oracle(generated, tmp_path, capsys):
+    data, _, sbb = generated
+    toml = tmp_path / "perceived.toml"
+    toml.write_text("size = 'tiny'\nperceived_objects = true\nsteps = 2\nbatch_size = 8\n")
+    assert main(["train", "--data", str(data), "--backbone", str(sbb), "--out", str(tmp_path / "r"),
+                 "--config", str(toml)]) == 2
+    err = capsys.readouterr().err
+    assert "perceived_objects needs a grounding backbone with its head" in err and "Traceback" not in err
+    assert not (tmp_path / "r" / "model.safetensors").exists()
+    with pytest.raises(RsclvizError, match="exclude each other"):
+        TrainConfig.for_size("tiny", perceived_objects=True, oracle_objects=True, rscl=False)
