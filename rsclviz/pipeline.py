@@ -101,6 +101,9 @@ class PipelineConfig:
             if dict(self.train_settings).get("oracle_objects"):
                 raise RsclvizError("train_settings: oracle_objects is an action-only diagnostic the "
                                    "pipeline does not run (it trains RS-CL models too): use `rsclviz train`")
+            if dict(self.train_settings).get("perceived_objects") and self.backbone_objective != "grounding":
+                raise RsclvizError("train_settings: perceived_objects reads the grounding backbone's head: "
+                                   "set backbone_objective = grounding (--backbone-objective grounding)")
             TrainConfig.for_size(self.size, **dict(self.train_settings))  # checked before any work
         if not self.seeds:
             raise RsclvizError("seeds: give at least one seed")

@@ -128,3 +128,11 @@ def test_perceived_objects_refuses_a_backbone_without_a_head_and_the_oracle(gene
     assert not (tmp_path / "r" / "model.safetensors").exists()
     with pytest.raises(RsclvizError, match="exclude each other"):
         TrainConfig.for_size("tiny", perceived_objects=True, oracle_objects=True, rscl=False)
+
+
+def test_the_pipeline_refuses_perceived_objects_without_a_grounding_backbone():
+    from rsclviz.pipeline import PipelineConfig
+
+    with pytest.raises(RsclvizError, match="perceived_objects reads the grounding backbone's head"):
+        PipelineConfig(train_settings=(("perceived_objects", True),))
+    assert PipelineConfig(backbone_objective="grounding", train_settings=(("perceived_objects", True),))
