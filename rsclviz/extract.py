@@ -345,6 +345,7 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     return acc.bundle({"name": name, "source": "checkpoint", "checkpoint": os.fspath(run),
                        "checkpoint_sha256": digest, "layer": layer, "pooling": pool, "rscl": rscl,
                        "oracle_objects": bool(getattr(policy.config, "oracle_objects", False)),
+                       "perceived_objects": bool(getattr(policy.config, "perceived_objects", False)),
                        "dataset": os.fspath(dataset.root), "stride": stride})
 
 

@@ -77,6 +77,9 @@ def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = No
         if vla.state_dim != 10 + LABEL_DIM:
             raise RsclvizError(f"{p / CONFIG}: oracle_objects with a {vla.state_dim}-d state "
                                f"(expected {10 + LABEL_DIM}: 10 proprioceptive + {LABEL_DIM} object dims)")
+    if cfg.perceived_objects != (vla.readout is not None):   # config and weights must agree
+        raise RsclvizError(f"{p / CONFIG}: perceived_objects is {cfg.perceived_objects} but the model "
+                           f"{'has no' if vla.readout is None else 'has an'} object readout")
     if backbone is None:
         run = p if (p / "checkpoints").is_dir() or (p / "backbone").is_dir() else p.parent.parent
         local = run / "backbone"

@@ -115,6 +115,11 @@ def test_a_perceived_model_trains_with_rscl_reloads_and_evaluates(generated, tmp
     monkeypatch.undo()
     r = evaluate(tmp_path / "run", "reach", episodes=1, workers=1, progress=False, image_size=16)
     assert r["episodes"] == 1 and r["per_episode"][0]["length"] > 0
+    # a config that disagrees with the weights about the readout is refused in one line
+    info["config"]["perceived_objects"] = False
+    (tmp_path / "run" / "config.json").write_text(json.dumps(info))
+    with pytest.raises(RsclvizError, match="perceived_objects is False but the model has an object readout"):
+        load_policy(tmp_path / "run")
 
 
 def test_perceived_objects_refuses_a_backbone_without_a_head_and_the_oracle(generated, tmp_path, capsys):
