@@ -68,7 +68,7 @@ def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = No
     info, cfg = read_config(p / CONFIG)
     try:
         vla = VLA.from_meta(cfg, info["model"])
-    except (TypeError, ValueError, ZeroDivisionError, RuntimeError) as e:
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, RuntimeError) as e:
         raise RsclvizError(f"{p / CONFIG}: cannot build the model it describes ({one_line(e)})") from None
     load_weights(vla, p / MODEL)
     vla.eval()
@@ -87,4 +87,8 @@ def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = No
     bb = load_backbone(backbone, cameras=info["backbone"].get("cameras"))
     if bb.fingerprint != info["backbone"]["fingerprint"]:
         raise RsclvizError(f"{backbone}: backbone weights differ from the ones this run was trained with")
+    ro = vla.readout
+    if ro is not None and (ro.n_tokens != bb.num_tokens(len(bb.cameras)) or ro.image_slice[0] != bb.layout(len(bb.cameras))[0][1]):
+        raise RsclvizError(f"{p / CONFIG}: the object readout expects {ro.n_tokens} tokens with the image tokens "
+                           f"from {ro.image_slice[0]}, not {backbone}'s layout")
     return Policy(vla, bb, cfg, info)

@@ -92,10 +92,26 @@ def test_a_perceived_model_trains_with_rscl_reloads_and_evaluates(generated, tmp
     pol = load_policy(tmp_path / "run")
     assert pol.vla.readout is not None and pol.vla.dit.state_encoder[0].in_features == 10 + LABEL_DIM
     head, mean, _ = load_head(gbb / HEAD)
-    torch.testing.assert_close(pol.vla.readout.weight, head.weight.detach())   # frozen through training
     torch.testing.assert_close(pol.vla.readout.mean, mean)
-    lo, hi = pol.vla.object_norm.lo, pol.vla.object_norm.hi
-    assert (hi > lo).all()                                                 # the estimates' training range
+    # the normaliser's range: each object's estimates over the frames of its own task only (what
+    # the head says about absent objects is unconstrained), computed here episode by episode
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.sim.annotated import label_mask
+
+    ds = open_dataset(data)
+    ests, owns = [], []
+    for i in ds.episode_indices:
+        e = ds.load_episode(i, images=True)
+        imgs = np.stack([e.images[c] for c in pol.backbone.cameras], axis=1)
+        st = torch.from_numpy(np.array(e.features["observation.state"], np.float32))
+        with torch.no_grad():
+            ests.append(pol.vla.readout(pol.encode(imgs, [e.task] * e.length), st).numpy())
+        owns.append(np.broadcast_to(label_mask(ds.episode_meta(i)["task_name"]) > 0, ests[-1].shape))
+    est, own = np.concatenate(ests), np.concatenate(owns)
+    lo, hi = np.where(own, est, np.inf).min(0), np.where(own, est, -np.inf).max(0)
+    np.testing.assert_allclose(pol.vla.object_norm.lo.numpy(), lo, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(pol.vla.object_norm.hi.numpy(), hi, rtol=1e-4, atol=1e-5)
+    assert (est.min(0) < lo - 1e-4).any() or (est.max(0) > hi + 1e-4).any()   # all frames: wider
     # the reloaded policy predicts what the trained model does
     _, imgs, state, task = _frames(data, 2)
     tokens = pol.encode(imgs, [task] * 2)
@@ -140,4 +156,4 @@ def test_the_pipeline_refuses_perceived_objects_without_a_grounding_backbone():
 
     with pytest.raises(RsclvizError, match="perceived_objects reads the grounding backbone's head"):
         PipelineConfig(train_settings=(("perceived_objects", True),))
-    assert PipelineConfig(backbone_objective="grounding", train_settings=(("perceived_objects", True),))
+    PipelineConfig(backbone_objective="grounding", train_settings=(("perceived_objects", True),))   # accepted

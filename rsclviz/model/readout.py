@@ -1,7 +1,8 @@
 """The frozen backbone's own object estimates, relative to the TCP: what the decoder of a
 `perceived_objects` model reads beside the proprioceptive state.
 
-    ro = ObjectReadout.from_head(weight, bias, mean, scale, image_slice=(8, 59), tcp_dim=...)
+    ro = ObjectReadout.from_head(weight, bias, mean, scale, n_tokens=59, image_slice=(8, 59), d=128,
+                                 tcp_dim=...)
     rel = ro(tokens, state)      # tokens [B, N, d] (Backbone.encode, position code included),
                                  # state [B, S] raw (TCP position first) -> [B, O] object - TCP
 
@@ -48,6 +49,9 @@ class ObjectReadout(nn.Module):
         if tuple(weight.shape) != tuple(ro.weight.shape):
             raise ValueError(f"grounding head of shape {tuple(weight.shape)}, expected {tuple(ro.weight.shape)} "
                              f"for {image_slice[1] - image_slice[0]} image tokens of width {d}")
+        for name, t in (("bias", bias), ("mean", mean), ("tcp_dim", tcp_dim)):
+            if tuple(torch.as_tensor(t).shape) != (ro.dim,):
+                raise ValueError(f"grounding head: {name} of shape {tuple(torch.as_tensor(t).shape)}, expected ({ro.dim},)")
         with torch.no_grad():
             ro.weight.copy_(weight)
             ro.bias.copy_(bias)

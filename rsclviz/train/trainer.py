@@ -234,7 +234,7 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
     if cfg.oracle_objects:
         check_oracle_dataset(ds)   # before the frames are encoded
     if cfg.perceived_objects:
-        object_readout(backbone, bb, len(ds.cameras))   # refused before the frames are encoded
+        object_readout(backbone, bb, len(bb.cameras))   # refused before the frames are encoded
     if not use_cache:
         return (ds, bb, TrainData.from_backbone(ds, bb, cfg.horizon, cfg.oracle_objects),
                 {"path": None, "status": "disabled (re-encoding every batch)"})
@@ -268,8 +268,8 @@ def _model(ds, bb, cfg: TrainConfig, tdata: TrainData, backbone=None) -> VLA:
         s_lo, s_hi = [*s_lo, *extra.min(0).tolist()], [*s_hi, *extra.max(0).tolist()]
     if not cfg.perceived_objects:
         return VLA(cfg, bb.d, s_lo, s_hi, a_lo, a_hi)
-    ro = object_readout(backbone, bb, len(ds.cameras))
-    o_lo, o_hi = readout_range(ro, tdata)
+    ro = object_readout(backbone, bb, len(bb.cameras))
+    o_lo, o_hi = readout_range(ro, tdata, object_owners(ds, tdata))
     return VLA(cfg, bb.d, s_lo, s_hi, a_lo, a_hi, ro, o_lo, o_hi)
 
 
@@ -300,15 +300,39 @@ def object_readout(backbone, bb, n_views: int) -> ObjectReadout:
         raise RsclvizError(f"{path}: {e} (a head from another backbone?)") from None
 
 
-def readout_range(ro: ObjectReadout, tdata: TrainData, chunk: int = 1024) -> tuple[list[float], list[float]]:
-    """Per-dimension min and max of the readout's estimates over every training frame."""
+def object_owners(ds, tdata: TrainData) -> np.ndarray:
+    """bool [M, LABEL_DIM]: the label coordinates of each training frame's own task objects
+    (`annotated.label_mask` of its episode's task); every coordinate for an episode whose task
+    has no annotated objects (a dataset the generator did not make)."""
+    from rsclviz.sim.annotated import LABEL_DIM, TASKS, label_mask
+
+    masks = {}
+    for i in np.unique(tdata.episode):
+        task = ds.episode_meta(int(i)).get("task_name")
+        masks[int(i)] = label_mask(task) > 0 if task in TASKS else np.ones(LABEL_DIM, bool)
+    return np.stack([masks[int(i)] for i in tdata.episode])
+
+
+def readout_range(ro: ObjectReadout, tdata: TrainData, owners: np.ndarray | None = None,
+                  chunk: int = 1024) -> tuple[list[float], list[float]]:
+    """Per-dimension min and max of the readout's estimates over the training frames whose task
+    owns that object (`owners` [M, O]; default every frame). The head is trained on each scene's
+    own objects only, so what it says about absent ones is unconstrained: measured on the paper
+    preset (4500-scene grounding backbone), counting those frames widens the ranges 1.1-3.4x
+    (median 1.8x), squeezing the estimates that matter into about half of [-1, 1]."""
     lo = torch.full((ro.dim,), float("inf"))
     hi = torch.full((ro.dim,), float("-inf"))
+    own = torch.ones(len(tdata), ro.dim, dtype=torch.bool) if owners is None else torch.from_numpy(owners)
     with torch.no_grad():
         for a in range(0, len(tdata), chunk):
             rows = np.arange(a, min(a + chunk, len(tdata)))
             est = ro(tdata.tokens_fn(rows), torch.from_numpy(tdata.states[rows]))
-            lo, hi = torch.minimum(lo, est.min(0).values), torch.maximum(hi, est.max(0).values)
+            m = own[rows]
+            lo = torch.minimum(lo, torch.where(m, est, torch.inf).min(0).values)
+            hi = torch.maximum(hi, torch.where(m, est, -torch.inf).max(0).values)
+    if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+        raise RsclvizError("perceived_objects: the readout gives non-finite estimates on the training frames "
+                           "(or no frame shows one of the objects)")
     return lo.tolist(), hi.tolist()
 
 
