@@ -60,3 +60,25 @@ def test_analyze_aligns_each_distinct_states_once(tmp_path, monkeypatch):
     assert main(["analyze", str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), "--out", str(tmp_path / "rep"),
                  "--projections", "pca", "--n-perm", "5", "--n-boot", "10"]) == 0
     assert len(calls) == 1
+
+
+def _row(name, scene, ci, std):
+    acc = {"value": scene, "ci95": ci, "chance_prior": 0.25, "value_std": std}
+    return {"name": name, "cknna": {"value": 0.1, "cross_episode": {"value": 0.05}},
+            "scene_accuracy": acc, "phase_accuracy": dict(acc)}
+
+
+def test_accuracy_bars_of_a_seed_aggregate_are_the_sd_not_the_first_seeds_interval(tmp_path):
+    from rsclviz.viz.figures import accuracy_bar, measures_figure
+
+    # regression: the mean over seeds (0.719) lies above seed 0's interval (0.60-0.70); the
+    # interval's distances were a negative error bar and matplotlib refused the figure
+    e = _row("a", 0.719, [0.60, 0.70], 0.049)["scene_accuracy"]
+    assert np.allclose(accuracy_bar(e, over_seeds=True), (71.9, 4.9, 4.9))
+    assert np.allclose(accuracy_bar(e, over_seeds=False), (71.9, 11.9, -1.9))
+    assert np.isnan(accuracy_bar(None, over_seeds=True)[0])
+    report = {"seeds": [0, 1, 2], "representations": [_row("a", 0.719, [0.60, 0.70], 0.049),
+                                                       _row("b", 0.5, [0.45, 0.55], 0.0)]}
+    paths = measures_figure(report, tmp_path / "measures")
+    assert sorted(p.suffix for p in paths) == [".pdf", ".png"]
+    assert all(p.stat().st_size > 0 for p in paths)

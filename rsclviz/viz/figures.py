@@ -128,11 +128,29 @@ def trajectory_figure(panels: list[Panel], path: str | os.PathLike, color_by: st
     return paths
 
 
+def accuracy_bar(entry: dict | None, over_seeds: bool) -> tuple[float, float, float]:
+    """(value, lower, upper error-bar lengths) in percent of a report's accuracy entry.
+
+    One seed's report: the bootstrap 95% interval. A report aggregated over seeds
+    (`rsclviz.pipeline.aggregate_seeds`) holds the mean over seeds but the first seed's interval,
+    which need not contain the mean: its bars are +- the sd over seeds instead. No entry: nan, 0, 0.
+    """
+    if not entry:
+        return float("nan"), 0.0, 0.0
+    v = 100 * entry["value"]
+    if over_seeds:
+        sd = 100 * float(entry.get("value_std", 0.0))
+        return v, sd, sd
+    return v, v - 100 * entry["ci95"][0], 100 * entry["ci95"][1] - v
+
+
 def measures_figure(report: dict, path: str | os.PathLike) -> list[Path]:
-    """Bars: CKNNA (all / cross-episode, null mean as a tick) and KNN accuracies with 95% CIs."""
+    """Bars: CKNNA (all / cross-episode, null mean as a tick) and KNN accuracies with 95% CIs
+    (with +- sd over seeds for a report aggregated over seeds)."""
     import matplotlib.pyplot as plt
 
     rows = report["representations"]
+    over_seeds = len(report.get("seeds") or ()) > 1
     names = [r["name"] for r in rows]
     x = np.arange(len(rows))
     with plt.rc_context(STYLE):
@@ -156,10 +174,10 @@ def measures_figure(report: dict, path: str | os.PathLike) -> list[Path]:
             vals, lo, hi, chance = [], [], [], []
             for r in rows:
                 e = r.get(key)
-                v = 100 * e["value"] if e else np.nan
+                v, l, h = accuracy_bar(e, over_seeds)
                 vals.append(v)
-                lo.append(v - 100 * e["ci95"][0] if e else 0)
-                hi.append(100 * e["ci95"][1] - v if e else 0)
+                lo.append(l)
+                hi.append(h)
                 chance.append(100 * e["chance_prior"] if e and "chance_prior" in e else np.nan)
             ax2.bar(x + off, vals, w, yerr=[lo, hi], capsize=2, label=label, color=color,
                     error_kw={"lw": 0.8})
@@ -167,7 +185,8 @@ def measures_figure(report: dict, path: str | os.PathLike) -> list[Path]:
                 if np.isfinite(c):
                     ax2.plot([xi - w / 2, xi + w / 2], [c, c], color="k", lw=1, ls=":")
         ax2.set_ylabel("KNN accuracy (%)")
-        ax2.set_title("cross-episode KNN (95% CI; dotted: prior chance)", pad=16)
+        spread = f"mean ± sd over {len(report['seeds'])} seeds" if over_seeds else "95% CI"
+        ax2.set_title(f"cross-episode KNN ({spread}; dotted: prior chance)", pad=16)
         ax2.legend(frameon=False, ncol=2, loc="lower center", bbox_to_anchor=(0.5, 0.99),
                    borderaxespad=0)
         for ax in (ax1, ax2):
