@@ -1,5 +1,7 @@
 """Reproduces the paper's Fig. 2 / Fig. 10: t-SNE of the "open the door" episodes across scenes,
-pre-trained backbone vs RS-CL, coloured by task progress and by scene family."""
+pre-trained backbone vs RS-CL (with --action-only, the action-only model between them: the
+comparison that tells RS-CL's effect from fine-tuning's), coloured by task progress and by
+scene family."""
 
 from __future__ import annotations
 
@@ -10,6 +12,8 @@ def main() -> None:
     ap = parser(__doc__)
     ap.add_argument("--method", default="tsne", choices=("tsne", "umap", "pca"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--action-only", action="store_true",
+                    help="add the action-only model's panel between the backbone and RS-CL")
     args = ap.parse_args()
     rep = load_report(args.run)
     from rsclviz.bundle import Bundle
@@ -18,6 +22,8 @@ def main() -> None:
 
     seed = (rep.get("seeds") or [args.seed])[0]
     keep = [("backbone", "pre-trained backbone"), ("rscl", "RS-CL")]
+    if args.action_only:
+        keep.insert(1, ("action_only", "action prediction only"))
     bundles = [Bundle.load(args.run / "bundles" / f"{k}-seed{seed}.npz") for k, _ in keep]
     rows = {r["name"]: r for r in rep["representations"]}
     sub = {**rep, "representations": [rows[n] for _, n in keep]}
