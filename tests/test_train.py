@@ -4,6 +4,7 @@ ablation flags, CLI, Hugging Face backbone."""
 from __future__ import annotations
 
 import json
+import shutil
 import stat
 
 import numpy as np
@@ -145,6 +146,24 @@ def test_feature_cache_hit_stale_corrupt(setup, tmp_path, make_dataset):
     td = TrainData.from_backbone(ds, bb, 16)                 # the re-encoding path gives the same tokens
     assert torch.allclose(td.batch(np.array([3, 50]))["tokens"],
                           torch.from_numpy(np.asarray(c.tokens[[3, 50]])), atol=1e-6)
+
+
+def test_feature_cache_key_covers_the_backbone_config(setup, tmp_path):
+    """Regression: the key held only the weights' sha256, so a backbone.json edited to another
+    text_tokens (same weights, different tokens) hit the old cache and trained on stale tokens."""
+    root, data, bb_dir = setup
+    from rsclviz.model.backbone import load_backbone
+    ds = open_dataset(data)
+    c = FeatureCache.open_or_build(ds, load_backbone(bb_dir), tmp_path / "cache")
+    edited = tmp_path / "bb"
+    shutil.copytree(bb_dir, edited)
+    meta = json.loads((edited / "backbone.json").read_text())
+    meta["config"]["text_tokens"] += 2
+    (edited / "backbone.json").write_text(json.dumps(meta))
+    bb2 = load_backbone(edited)
+    c2 = FeatureCache.open_or_build(ds, bb2, tmp_path / "cache")
+    assert c2.status == "built" and c2.key != c.key
+    assert c2.tokens.shape[1] == c.tokens.shape[1] + 2 == bb2.num_tokens(2)
 
 
 @pytest.mark.parametrize("flags", [

@@ -6,7 +6,8 @@
     cache.view_slices, cache.text_slice, cache.status   # status: "hit" | "built" | "rebuilt: <why>"
 
 Layout: ROOT/<key[:20]>/{tokens.npy, rows.npy, meta.json}. The key is a sha256 over the
-dataset's files (contents), the backbone's weights fingerprint and layout, and the cache format.
+dataset's files (contents), the backbone's weights fingerprint, config and layout, and the cache
+format.
 meta.json is written last and holds the key, the shapes and the sha256 of tokens.npy and
 rows.npy; a cache whose meta is missing, whose key, shape or checksum disagrees, or that cannot
 be memory-mapped, is rebuilt (never silently used).
@@ -14,6 +15,7 @@ be memory-mapped, is rebuilt (never silently used).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -45,9 +47,16 @@ def dataset_fingerprint(root: str | os.PathLike) -> str:
 
 
 def cache_key(dataset_fp: str, backbone) -> str:
+    """sha256 of what the tokens depend on. A native backbone's fingerprint is its weights' sha256
+    alone, and its config (image size, text tokens, vocabulary buckets, ...) changes the tokens of
+    the same weights, so the config is part of the key; an HF backbone's fingerprint covers its
+    settings already."""
     spec = {"format": FORMAT, "dataset": dataset_fp, "backbone": backbone.fingerprint,
             "kind": backbone.kind, "cameras": list(backbone.cameras), "d": backbone.d}
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+    cfg = getattr(backbone, "cfg", None)
+    if dataclasses.is_dataclass(cfg):
+        spec["config"] = dataclasses.asdict(cfg)
+    return hashlib.sha256(json.dumps(spec, sort_keys=True, default=list).encode()).hexdigest()
 
 
 @dataclass
