@@ -618,6 +618,33 @@ def test_serve_refuses_a_port_taken_after_the_check(monkeypatch, free_port):
         assert all(_gone(p) for p in _children(os.getpid()) - before)
 
 
+_STOPPED_AT_THE_URL = """
+import os, signal, sys
+from rsclviz.bundle import Bundle
+from rsclviz.viz import viewer
+data = viewer.prepare([Bundle.load(sys.argv[1])], n_phases=4)
+def echo(line):
+    print(line, flush=True)
+    if "open http" in line:  # a supervisor stopping us the moment it reads the URL
+        os.kill(os.getpid(), signal.SIGTERM)
+server = viewer.serve_recording(data, grpc_port=int(sys.argv[2]), web_port=int(sys.argv[3]), echo=echo)
+print("running" if server.running else "stopped", server.pid, flush=True)
+"""
+
+
+def test_sigterm_right_after_the_url_is_a_normal_stop(tmp_path, bundles, free_port):
+    """Regression (seen as a flaky CI failure of the test below, exit -15): the SIGTERM handler
+    was installed only in RerunServer.wait(), after the URL and two more lines were printed, so
+    a SIGTERM sent on reading the URL could kill the command with the default action."""
+    viewer.prepare([bundles[0]], n_phases=4)  # phases into the (shared) cache
+    proc = subprocess.run([sys.executable, "-c", _STOPPED_AT_THE_URL, bundles[0].source,
+                           str(free_port()), str(free_port())], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "RERUN_ANALYTICS": "off"})
+    assert proc.returncode == 0, proc.stderr
+    last = proc.stdout.strip().splitlines()[-1].split()
+    assert last[0] == "stopped" and _gone(int(last[1]))
+
+
 @pytest.mark.slow
 def test_cli_serve_prints_a_url_that_answers(tmp_path, bundles, free_port):
     grpc, web = free_port(), free_port()

@@ -24,6 +24,7 @@ with `--bind 127.0.0.1`, detached, and left open once the recording is in (`rele
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import functools
 import ipaddress
@@ -273,16 +274,12 @@ class RerunServer:
     def wait(self) -> None:
         """Block until Ctrl-C or SIGTERM (then stop the server) or until the server exits by
         itself (RsclvizError with its last log line)."""
-        previous = None
-        if threading.current_thread() is threading.main_thread():
-            previous = signal.signal(signal.SIGTERM, _interrupt)
         try:
-            self.proc.wait()
+            with sigterm_as_interrupt():
+                self.proc.wait()
         except KeyboardInterrupt:
             pass
         finally:
-            if previous is not None:
-                signal.signal(signal.SIGTERM, previous)
             rc, tail = self.proc.poll(), self.log_tail()
             self.stop()
         if rc is not None:
@@ -297,6 +294,21 @@ class RerunServer:
 
 def _interrupt(signum, frame):
     raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Inside, SIGTERM raises KeyboardInterrupt (in the main thread; elsewhere signals cannot be
+    handled and this does nothing), so a terminated server command stops its server and exits
+    normally; the previous handler is restored on leaving."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _shutdown(proc: subprocess.Popen, log) -> None:

@@ -27,6 +27,7 @@ index), see `rsclviz.viz.viewer_data`. All temporal data is sent with `send_colu
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -36,7 +37,7 @@ import numpy as np
 
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_path
-from rsclviz.viz.serve import exposure_warning, start_server, tunnel_hint
+from rsclviz.viz.serve import exposure_warning, sigterm_as_interrupt, start_server, tunnel_hint
 from rsclviz.viz.viewer_data import COLOURING_TITLES, TAB10, ViewData
 from rsclviz.viz.viewer_data import load_report, prepare  # noqa: F401 (re-exported: the viewer's API)
 
@@ -209,11 +210,20 @@ def serve_recording(data: ViewData, grpc_port: int = 9876, web_port: int = 9090,
     other address prints a one-line warning on stderr), and print the URL to open (no browser is
     started). Returns the server's handle (`rsclviz.viz.serve.RerunServer`: `.url`, `.stop()`,
     a context manager). With `wait`, blocks until Ctrl-C / SIGTERM, then stops the server."""
+    # SIGTERM is handled from before the URL is printed (a supervisor may stop us as soon as it
+    # reads it): before the URL it interrupts (exit 130), after it it is a normal stop
+    with sigterm_as_interrupt() if wait else contextlib.nullcontext():
+        return _serve(data, grpc_port, web_port, bind, wait, echo, server_memory_limit)
+
+
+def _serve(data: ViewData, grpc_port: int, web_port: int, bind: str, wait: bool,
+           echo: Callable[[str], None], server_memory_limit: str) -> Any:
     from urllib.parse import quote
 
     from rsclviz.viz.rerun_compat import connect_grpc
 
     server = start_server(grpc_port, web_port, bind, server_memory_limit=server_memory_limit)
+    announced = False
     try:
         warning = exposure_warning(server.bind, grpc_port, web_port)
         if warning:
@@ -224,16 +234,21 @@ def serve_recording(data: ViewData, grpc_port: int = 9876, web_port: int = 9090,
         host = f"[{server.url_host}]" if ":" in server.url_host else server.url_host
         uri = f"rerun+http://{host}:{grpc_port}/proxy"
         server.url = f"http://{host}:{web_port}/?url={quote(uri, safe='')}"
+        announced = True  # from here a reader may have the URL: SIGTERM is a normal stop
         echo(f"serving {data.n_samples} samples: open {server.url}")
         tunnel = tunnel_hint(server.bind, grpc_port, web_port)
         if tunnel:
             echo(f"(from another machine, tunnel both ports first: {tunnel})")
         echo(f"(native viewer: rerun {uri}; Ctrl-C to stop)")
+        if wait:
+            server.wait()
+    except KeyboardInterrupt:
+        server.stop()
+        if not (announced and wait):
+            raise
     except BaseException:
         server.stop()
         raise
-    if wait:
-        server.wait()
     return server
 
 
