@@ -56,7 +56,7 @@ def cache_key(dataset_fp: str, backbone) -> str:
     cfg = getattr(backbone, "cfg", None)
     if dataclasses.is_dataclass(cfg):
         spec["config"] = dataclasses.asdict(cfg)
-    return hashlib.sha256(json.dumps(spec, sort_keys=True, default=list).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
 
 
 @dataclass
