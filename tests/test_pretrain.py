@@ -264,3 +264,24 @@ def test_grounding_with_located_keypoints_reports_their_pixel_error(tmp_path):
     head, mean, scale = load_head(tmp_path / "bb" / HEAD)     # the head reads the fused token too
     x = torch.zeros(2, len(bb.cameras), 3, bb.cfg.image_size, bb.cfg.image_size)
     assert head(image_features(bb, x)).shape == (2, LABEL_DIM)
+
+
+def test_image_size_is_a_pretraining_option_the_saved_backbone_keeps(tmp_path):
+    from rsclviz.model.backbone import load_backbone
+    from rsclviz.train.pretrain import pretrain_backbone
+
+    data = _generated(tmp_path)
+    with pytest.raises(RsclvizError, match="image_size must be"):
+        pretrain_backbone(data, tmp_path / "bb", size="tiny", objective="grounding", progress=False,
+                          image_size=4)
+    assert not (tmp_path / "bb").exists()
+    s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=2, batch_size=8, scenes=6,
+                          objective="grounding", workers=1, progress=False, keypoints=4, locate=1.0,
+                          image_size=48)
+    assert all(0 <= e <= 48 * 2 ** 0.5 for e in s["heldout_keypoint_px"].values())
+    meta = json.loads((tmp_path / "bb" / "backbone.json").read_text())
+    assert meta["config"]["image_size"] == 48
+    bb = load_backbone(tmp_path / "bb")
+    # a 96-pixel dataset frame is resized to the backbone's 48 pixels: keypoint maps at half of it
+    tok, logits = bb.image_tokens(torch.zeros(1, len(bb.cameras), 3, 48, 48))
+    assert logits.shape[-2:] == (24, 24) and tok.shape[1] == len(bb.cameras) * bb.cfg.tokens_per_view()

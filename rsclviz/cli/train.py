@@ -38,6 +38,8 @@ def pretrain_backbone_cmd(
                                                "--keypoints 4 or more; 0: off)")] = 0.0,
     fuse: Annotated[bool, typer.Option(help="one more token after the views, an MLP over every view's "
                                             "keypoints (needs --keypoints)")] = False,
+    image_size: Annotated[Optional[int], typer.Option(help="square size the frames are resized to "
+                                                           "(default: the size's, 64 for small)")] = None,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -49,7 +51,7 @@ def pretrain_backbone_cmd(
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
                                 coords=coords, jitter=jitter, positives=positives, detect=detect,
-                                keypoints=keypoints, locate=locate, fuse=fuse)
+                                keypoints=keypoints, locate=locate, fuse=fuse, image_size=image_size)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 

@@ -116,6 +116,7 @@ class BackboneConfig:
         check_choice("objective", self.objective, ("simclr", "grounding"), w)
         check_choice("positives", self.positives, POSITIVES, w)
         check_bool("coords", self.coords, w)
+        check_int("image_size", self.image_size, 8, 512, w)
         check_int("keypoints", self.keypoints, 0, 256, w)
         check_int("scenes", self.scenes, 1, 1_000_000, w)
         check_number("jitter", self.jitter, 0, 2, where=w)

@@ -58,7 +58,8 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       max_frame_bytes: int = 2 << 30, objective: str = "simclr",
                       scenes: int | None = None, workers: int = 2, coords: bool = False,
                       jitter: float = 0.0, positives: str | None = None, detect: float = 0.0,
-                      keypoints: int = 0, locate: float = 0.0, fuse: bool = False) -> dict[str, Any]:
+                      keypoints: int = 0, locate: float = 0.0, fuse: bool = False,
+                      image_size: int | None = None) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -73,7 +74,8 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     weight (`BackboneConfig.detect`); `keypoints`: soft-argmax keypoints per view, one more
     token (`BackboneConfig.keypoints`); `locate`: grounding's keypoint localisation weight
     (`BackboneConfig.locate`); `fuse`: one more token from every view's keypoints
-    (`BackboneConfig.fuse`)."""
+    (`BackboneConfig.fuse`); `image_size`: the square size frames are resized to (default: the
+    size's preset, 64 for small; the keypoint maps are half of it)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
@@ -87,6 +89,8 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
         kw["scenes"] = scenes
     if positives is not None:
         kw["positives"] = positives
+    if image_size is not None:
+        kw["image_size"] = image_size
     cfg = BackboneConfig.for_size(size, **kw)      # validated before any work
     check_int("threads", threads, 1, MAX_THREADS)
     check_int("workers", workers, 1, MAX_WORKERS)
