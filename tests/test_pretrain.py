@@ -285,3 +285,41 @@ def test_image_size_is_a_pretraining_option_the_saved_backbone_keeps(tmp_path):
     # a 96-pixel dataset frame is resized to the backbone's 48 pixels: keypoint maps at half of it
     tok, logits = bb.image_tokens(torch.zeros(1, len(bb.cameras), 3, 48, 48))
     assert logits.shape[-2:] == (24, 24) and tok.shape[1] == len(bb.cameras) * bb.cfg.tokens_per_view()
+
+
+def test_own_arm_scenes_show_the_arm_of_the_expert_rollout_in_their_own_layout():
+    from rsclviz.sim.annotated import TASKS, object_points
+    from rsclviz.sim.env import layout_rng
+    from rsclviz.sim.scene_view import SceneView
+    from rsclviz.sim.tasks import get_task
+
+    from rsclviz.model.backbone import BackboneConfig
+
+    with pytest.raises(RsclvizError, match=r"own_arm must be in \[0, 1\]"):
+        annotated_frames(1, own_arm=1.5)
+    with pytest.raises(RsclvizError, match="backbone config: own_arm must be <= 1"):
+        BackboneConfig.for_size("tiny", objective="grounding", own_arm=2.0)
+    a = annotated_frames(3, image_size=16, per_scene=3, per_view=1, bank_rollouts=1, workers=1, own_arm=1.0)
+    b = annotated_frames(3, image_size=16, per_scene=3, per_view=1, bank_rollouts=1, workers=1)
+    assert not np.array_equal(a.images, b.images)
+    seeds = np.random.SeedSequence([0, 0x6A0D]).generate_state(3, np.uint32)
+    for k, task in enumerate(TASKS):
+        seed = SEED_BASE + int(seeds[k])
+        traj = simulate(task, seed)
+        # the rollout's layout is the one the scene draws (both from layout_rng(task, seed))
+        assert traj.layout == get_task(task).sample_layout(layout_rng(task, seed))
+        # independently: every frame of the rollout projected through a fresh view; each annotated
+        # frame's wrist-view object pixels are those of one rollout frame (the arm moves the wrist camera)
+        f = traj.features
+        env = f["observation.environment_state"].astype(np.float64)
+        labels, _ = object_labels(task, traj.layout, env.astype(np.float32))
+        view = SceneView(task, traj.layout, int(a.family[3 * k]), 0, image_size=16)
+        try:
+            ref = view.project_trajectory(f["observation.joints"].astype(np.float64), env, object_points(labels))
+        finally:
+            view.close()
+        got = a.pixels[a.episode == k]
+        for frame in got:
+            d = np.abs(ref[:, 2] - frame[2]).reshape(len(ref), -1).max(1)     # wrist view
+            assert d.min() < 1e-3, (task, d.min())
+        assert np.all(np.isin(a.labels[a.episode == k], labels))   # labels from the rollout's frames

@@ -67,6 +67,8 @@ class BackboneConfig:
                                 # features lose what changes within an episode, the arm's pose)
     scenes: int = 1500          # grounding: annotated scenes rendered (4 frames each)
     jitter: float = 0.0         # grounding: photometric jitter strength (0: off; positions kept)
+    own_arm: float = 0.0        # grounding: fraction of annotated scenes showing the arm of an expert
+                                # rollout in their own layout (at and over its object), not bank poses
     detect: float = 0.0         # grounding: weight of the per-view detection term (0: off): each
                                 # image token scores how near its cell each object appears
     fuse: bool = False          # one more token after the views: an MLP over every view's keypoints
@@ -120,6 +122,7 @@ class BackboneConfig:
         check_int("keypoints", self.keypoints, 0, 256, w)
         check_int("scenes", self.scenes, 1, 1_000_000, w)
         check_number("jitter", self.jitter, 0, 2, where=w)
+        check_number("own_arm", self.own_arm, 0, 1, where=w)
         check_number("detect", self.detect, 0, 100, where=w)
         check_number("locate", self.locate, 0, 100, where=w)
         check_bool("fuse", self.fuse, w)

@@ -5,7 +5,10 @@ arm in poses of scripted-expert rollouts, each frame labelled with the world pos
 task objects. No robot state or action is stored: the labels are object positions only, the
 arm is in the picture as in any photo of a robot scene. Half of the frames are drawn with the
 arm's joints perturbed (render only, no physics) so that where the arm is does not tell where
-the object is.
+the object is. With `own_arm` > 0 that fraction of the scenes instead shows the arm of an expert
+rollout in the scene's own layout (unperturbed): the gripper over, at and around its own object,
+covering it as in every demonstration's last phases, which bank poses (other layouts) almost
+never show.
 
     frames = annotated_frames(1500, cameras=("left_shoulder", "right_shoulder", "wrist"))
     frames.images    # uint8 [M, V, H, W, 3]
@@ -156,11 +159,22 @@ class _Scene:
     variant: int
 
 
-def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, int, tuple[str, ...]]):
+def _own_poses(task: str, seed: int, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(joints [n, 9], env_state [n, 8]) of `n` random frames of the expert's rollout from the
+    scene's own seed (its layout: `TaskEnv` samples it from `layout_rng(task, seed)` as the scene
+    does); the objects are where that rollout has them."""
+    f = simulate(task, seed).features
+    t = rng.integers(len(f["action"]), size=n)
+    return (f["observation.joints"][t].astype(np.float64),
+            f["observation.environment_state"][t].astype(np.float64))
+
+
+def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, int, tuple[str, ...], float]):
     """Frames of each scene: its own layout (objects at their initial pose unless a bank pose has
-    moved them), the arm from random bank poses of its task, half of them perturbed. Consecutive
-    scenes of one task, family and variant share a render model (`SceneView.relayout`)."""
-    scenes, bank, per_scene, arm_noise, image_size, cameras = job
+    moved them), the arm from random bank poses of its task, half of them perturbed, or, for a
+    fraction `own_arm` of the scenes, from the expert's rollout in that layout (`_own_poses`).
+    Consecutive scenes of one task, family and variant share a render model (`SceneView.relayout`)."""
+    scenes, bank, per_scene, arm_noise, image_size, cameras, own_arm = job
     out = []
     view, key = None, None
     try:
@@ -180,6 +194,9 @@ def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, 
             env_state = np.stack([p.env_state if p.moved else own for p in poses]).astype(np.float64)
             perturb = rng.random(per_scene) < 0.5
             joints[perturb, :arm.N_ARM] += rng.uniform(-1, 1, (int(perturb.sum()), arm.N_ARM)) * arm_noise
+            own_rng = np.random.default_rng([sc.seed, 0x0A4])   # its own stream: own_arm 0 draws as before
+            if own_arm > 0 and own_rng.random() < own_arm:
+                joints, env_state = _own_poses(sc.task, sc.seed, per_scene, own_rng)
             ims = view.render_trajectory(joints, env_state)
             labels, mask = object_labels(sc.task, layout, env_state.astype(np.float32))
             pix = view.project_trajectory(joints, env_state, object_points(labels))
@@ -193,7 +210,7 @@ def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, 
 def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_size: int = 96,
                      tasks: Sequence[str] = TASKS, families: Sequence[int] = tuple(range(N_FAMILIES)),
                      per_scene: int = 4, per_view: int = 4, bank_rollouts: int = 24, arm_noise: float = 0.35,
-                     seed: int = 0, workers: int = 2) -> AnnotatedFrames:
+                     seed: int = 0, workers: int = 2, own_arm: float = 0.0) -> AnnotatedFrames:
     """`per_scene` frames of each of `n_scenes` scenes (tasks and families round-robin, a layout
     and scene variant each). Diversity of object positions is what a position read-out needs
     (measured: 400 rollouts x every 6th frame left the reach target at the mean's error), and a
@@ -201,8 +218,11 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
     `bank_rollouts` simulated expert rollouts per task, reused across scenes: a scene's objects
     are at their own initial pose, or where the bank pose's arm has moved them (grasped cube,
     opened door). Blocks of `per_view` consecutive scenes share task, family and scene variant, so
-    one compiled render model draws them all (compiling costs ~10 frames' rendering). Deterministic
-    in the arguments (not in `workers`)."""
+    one compiled render model draws them all (compiling costs ~10 frames' rendering). `own_arm`:
+    the fraction of scenes whose arm comes from an expert rollout in their own layout instead
+    (each costs one rollout, ~0.2 s). Deterministic in the arguments (not in `workers`)."""
+    if not 0 <= own_arm <= 1:
+        raise RsclvizError(f"annotated frames: own_arm must be in [0, 1], got {own_arm}")
     if n_scenes < 1 or per_scene < 1 or per_view < 1 or bank_rollouts < 1 or image_size < 8 or arm_noise < 0 or workers < 1:
         raise RsclvizError(f"annotated frames: need n_scenes, per_scene, bank_rollouts, workers >= 1, "
                            f"image_size >= 8, arm_noise >= 0 (got {n_scenes}, {per_scene}, {bank_rollouts}, "
@@ -219,7 +239,7 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
     size = per_view * max(1, min(50 // per_view, -(-n_scenes // (4 * workers * per_view))))  # whole blocks
     chunks = [scenes[i:i + size] for i in range(0, n_scenes, size)]
     jobs = [(c, {t: bank[t] for t in {sc.task for sc in c}}, per_scene, float(arm_noise), int(image_size),
-             tuple(cameras)) for c in chunks]
+             tuple(cameras), float(own_arm)) for c in chunks]
     if workers == 1 or len(jobs) == 1:
         parts = [r for j in jobs for r in _render_scenes(j)]
     else:
