@@ -43,30 +43,9 @@ def error_rows(pred: np.ndarray, labels: np.ndarray, mask: np.ndarray, progress:
     return out
 
 
-def dataset_frames(ds, cameras, stride: int):
-    """Every `stride`-th frame of the episodes whose task has annotated objects: (images
-    [M, V, H, W, 3], labels [M, L], mask [M, L], progress [M] = t / T)."""
-    from rsclviz.sim.annotated import TASKS, object_labels
-
-    ims, ys, ms, prog = [], [], [], []
-    for i in ds.episode_indices:
-        meta = ds.episode_meta(i)
-        if meta.get("task_name") not in TASKS:
-            continue
-        e = ds.load_episode(i, images=True, cameras=cameras)
-        T = ds.episode_length(i)
-        rows = np.arange(0, T, stride)
-        y, m = object_labels(meta["task_name"], meta["layout"], e.features["observation.environment_state"][rows])
-        ims.append(np.stack([e.images[c][rows] for c in cameras], 1))
-        ys.append(y)
-        ms.append(np.broadcast_to(m, y.shape))
-        prog.append(rows / T)
-    return np.concatenate(ims), np.concatenate(ys), np.concatenate(ms), np.concatenate(prog)
-
-
 def main() -> None:
     import torch
-    from object_probe import head_predictions
+    from object_probe import episode_frames, head_predictions
 
     from rsclviz.datasets.reader import open_dataset
     from rsclviz.errors import RsclvizError
@@ -83,7 +62,7 @@ def main() -> None:
     torch.set_num_threads(2)
     ds = open_dataset(args.data)
     bb = load_backbone(args.backbone)
-    ims, y, m, prog = dataset_frames(ds, bb.cameras, args.stride)
+    ims, _, y, m, _, prog = episode_frames(ds, bb.cameras, args.stride)
     pred = head_predictions(args.backbone, bb, ims)
     if pred is None:
         raise RsclvizError(f"{args.backbone}: no grounding head (pre-train it with --objective grounding)")

@@ -59,10 +59,10 @@ def backbone_tokens(bb, images: np.ndarray, texts: list[str], batch: int = 128) 
 
 def episode_frames(ds, cameras, stride: int):
     """Every `stride`-th frame of the dataset's episodes whose task has annotated objects:
-    (images [M, V, H, W, 3], texts, labels [M, L], mask [M, L], episode [M])."""
+    (images [M, V, H, W, 3], texts, labels [M, L], mask [M, L], episode [M], progress [M] = t / T)."""
     from rsclviz.sim.annotated import TASKS, object_labels
 
-    ims, texts, ys, ms, eps = [], [], [], [], []
+    ims, texts, ys, ms, eps, prog = [], [], [], [], [], []
     for i in ds.episode_indices:
         meta = ds.episode_meta(i)
         if meta.get("task_name") not in TASKS:
@@ -75,7 +75,9 @@ def episode_frames(ds, cameras, stride: int):
         ys.append(y)
         ms.append(np.broadcast_to(m, y.shape))
         eps.append(np.full(len(rows), i))
-    return np.concatenate(ims), texts, np.concatenate(ys), np.concatenate(ms), np.concatenate(eps)
+        prog.append(rows / ds.episode_length(i))
+    return (np.concatenate(ims), texts, np.concatenate(ys), np.concatenate(ms), np.concatenate(eps),
+            np.concatenate(prog))
 
 
 def fit_frames(ds, cameras, scenes: int, seed: int):
@@ -165,7 +167,7 @@ def main() -> None:
     ds = open_dataset(args.data or args.run / "data")
     bb = load_backbone(bb_dir)
     fr, fit_texts = fit_frames(ds, bb.cameras, args.scenes, seed=10_000 + bb.cfg.seed)
-    ims, texts, y_e, m_e, ep = episode_frames(ds, bb.cameras, args.stride)
+    ims, texts, y_e, m_e, ep, _ = episode_frames(ds, bb.cameras, args.stride)
     tok_f, tok_e = backbone_tokens(bb, fr.images, fit_texts), backbone_tokens(bb, ims, texts)
     reps_fit = {"pre-trained backbone, all tokens": tok_f.reshape(len(tok_f), -1)}
     reps_eval = {"pre-trained backbone, all tokens": tok_e.reshape(len(tok_e), -1)}
