@@ -78,6 +78,7 @@ class PipelineConfig:
     tasks: str | None = None
     image_size: int = 96
     expert: str = "scripted"         # the generator's expert (rsclviz.sim.rollout.EXPERTS)
+    pushes: float = 0.0              # the feedback expert's push rate (rsclviz.sim.pushes)
     projections: tuple[str, ...] = ("tsne", "umap")
     n_perm: int = 200
     generator_seed: int = 0
@@ -155,7 +156,8 @@ class PipelineConfig:
     def generate_args(self):
         return make_args(preset=None if self.episodes else self.preset, episodes=self.episodes,
                          tasks=self.tasks, families=None, image_size=self.image_size,
-                         seed=self.generator_seed, replay_from=None, expert=self.expert)
+                         seed=self.generator_seed, replay_from=None, expert=self.expert,
+                         pushes=self.pushes)
 
     def models(self) -> list[tuple[str, str, dict[str, Any]]]:
         """(kind, report row, pipeline-set TrainConfig fields) of the models each seed trains."""

@@ -89,6 +89,8 @@ def test_feedback_expert_is_recorded_where_it_changes_the_data(tmp_path):
     (dict(replay_from="x", tasks="reach"), "do not apply with `replay_from`"),
     (dict(expert="oracle"), "expert: unknown expert 'oracle' (choose from scripted, feedback"),
     (dict(replay_from="x", expert="feedback"), "`expert` does not apply with `replay_from`"),
+    (dict(pushes=0.1), "pushes need the feedback expert"),
+    (dict(expert="feedback", pushes=-0.1), "pushes must be >= 0"),
 ])
 def test_bad_arguments_are_one_line_errors(kw, message):
     with pytest.raises(RsclvizError, match=message.replace("(", r"\(")) as e:

@@ -36,6 +36,10 @@ def generate_cmd(
         help="scripted (a plan drawn per episode: via points, min-jerk timings) or feedback "
              "(capped proportional steps toward phase goals: each action follows from what the "
              "robot observes)")] = "scripted",
+    pushes: Annotated[float, typer.Option(
+        help="feedback expert: probability per control step that the arm is pushed off the "
+             "expert's path for 3-8 steps while it approaches an object; the recorded actions stay "
+             "the expert's corrections (recovery data, DART; 0: none)")] = 0.0,
     overwrite: Annotated[bool, typer.Option(help="replace an existing dataset at --out")] = False,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
@@ -46,7 +50,8 @@ def generate_cmd(
 
     args = make_args(preset=preset, episodes=episodes, tasks=tasks, families=families,
                      image_size=image_size, seed=seed,
-                     replay_from=str(replay_from) if replay_from is not None else None, expert=expert)
+                     replay_from=str(replay_from) if replay_from is not None else None, expert=expert,
+                     pushes=pushes)
     result = generate(out, args, workers=workers, progress=progress, overwrite=overwrite)
     rates = ", ".join(f"{t} {ok}/{n}" for t, (ok, n) in result.success.items())
     resumed = result.episodes - result.made

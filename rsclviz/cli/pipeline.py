@@ -31,6 +31,10 @@ def pipeline(
     expert: Annotated[str, typer.Option(
         help="demonstrations: scripted (per-episode plans) or feedback (actions follow from the "
              "observation)")] = "scripted",
+    pushes: Annotated[float, typer.Option(
+        help="feedback expert: probability per control step that the arm is pushed off the "
+             "expert's path for 3-8 steps while it approaches an object (recovery data, DART; 0: "
+             "none)")] = 0.0,
     projections: Annotated[str, typer.Option(help="trajectory figures: tsne,umap,pca or none")] = "tsne,umap",
     workers: Annotated[int, typer.Option(help="generator and evaluation worker processes")] = 2,
     train_jobs: Annotated[int, typer.Option(
@@ -62,7 +66,7 @@ def pipeline(
     cfg = PipelineConfig(train_settings=settings, backbone_settings=bb_settings, preset=preset, seeds=seed_list, size=size, steps=steps,
                          pretrain_steps=pretrain_steps, backbone_objective=backbone_objective,
                          backbone_positives=backbone_positives, stride=stride, episodes=episodes,
-                         tasks=tasks, image_size=image_size, expert=expert, projections=methods,
+                         tasks=tasks, image_size=image_size, expert=expert, pushes=pushes, projections=methods,
                          eval_episodes=evaluate, eval_execute=execute,
                          rscl_reductions=tuple(r.strip() for r in rscl_reductions.split(",") if r.strip()))
     report = run_pipeline(out, cfg, workers=workers, log=lambda m: typer.echo(m, err=True),

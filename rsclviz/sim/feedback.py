@@ -76,6 +76,16 @@ class FeedbackExpert:
     def phase(self) -> str:
         return self.phases[min(self.i, len(self.phases) - 1)].name
 
+    @property
+    def pushable(self) -> bool:
+        """Whether `rsclviz.sim.pushes` may push the arm now: the current phase moves an open
+        gripper toward a goal (it ends on arrival, not after a step count or an object's state)
+        and is not the last one (a push there would end the episode off its goal)."""
+        if self.done or self.i == len(self.phases) - 1:
+            return False
+        ph = self.phases[self.i]
+        return ph.steps is None and ph.done is None and ph.gripper == OPEN
+
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         ph = self.phases[min(self.i, len(self.phases) - 1)]
         pos, rot, env = obs["state"][:3], rot_from_6d(obs["state"][3:9]), obs["env_state"]

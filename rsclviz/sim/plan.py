@@ -23,7 +23,8 @@ from rsclviz.sim.model import CAMERAS
 from rsclviz.sim.rollout import EXPERTS, EpisodeSpec
 from rsclviz.sim.scenes import FAMILIES, family_id
 from rsclviz.sim.tasks import TASK_NAMES
-from rsclviz.validate import MAX_SEED, check_int
+from rsclviz.sim.pushes import MAX_RATE
+from rsclviz.validate import MAX_SEED, check_int, check_number
 
 PRESETS: dict[str, dict[str, Any]] = {
     # a few dozen episodes: the demo pipeline and tests (each task in each family twice)
@@ -51,6 +52,7 @@ class GenerateArgs:
     replay_from: str | None = None
     preset: str | None = None
     expert: str = "scripted"        # a key of rsclviz.sim.rollout.EXPERTS
+    pushes: float = 0.0             # push rate of the feedback expert (rsclviz.sim.pushes)
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -60,6 +62,8 @@ class GenerateArgs:
             # absent means scripted: staging folders and pipeline stages made before the
             # feedback expert existed keep their arguments and digests, and resume
             del d["expert"]
+        if self.pushes == 0:
+            del d["pushes"]   # absent means none: digests of earlier datasets are unchanged
         return d
 
 
@@ -77,10 +81,15 @@ def parse_list(text: str | None, what: str) -> list[str]:
 
 
 def make_args(*, preset: str | None, episodes: int | None, tasks: str | None, families: str | None,
-              image_size: int, seed: int, replay_from: str | None, expert: str = "scripted") -> GenerateArgs:
+              image_size: int, seed: int, replay_from: str | None, expert: str = "scripted",
+              pushes: float = 0.0) -> GenerateArgs:
     """Validate the CLI options (RsclvizError, one line, for anything wrong)."""
     if expert not in EXPERTS:
         raise RsclvizError(f"expert: unknown expert {expert!r} (choose from {', '.join(EXPERTS)})")
+    check_number("pushes", pushes, 0, MAX_RATE)
+    if pushes > 0 and expert != "feedback":
+        raise RsclvizError("pushes need the feedback expert (--expert feedback): a scripted expert "
+                           "follows a fixed plan and does not correct a push")
     if replay_from is not None and expert != "scripted":
         raise RsclvizError("`expert` does not apply with `replay_from` (the motions come from the source dataset)")
     if preset is not None and preset not in PRESETS:
@@ -110,7 +119,7 @@ def make_args(*, preset: str | None, episodes: int | None, tasks: str | None, fa
         replay_from = str(Path(replay_from))
     return GenerateArgs(episodes=episodes, tasks=tuple(task_list), families=tuple(fam_list),
                         image_size=int(image_size), seed=int(seed), replay_from=replay_from,
-                        preset=preset, expert=expert)
+                        preset=preset, expert=expert, pushes=float(pushes))
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -149,7 +158,7 @@ def plan_generation(args: GenerateArgs) -> list[EpisodeSpec]:
     fams = assign_families(tasks, args.families)
     return [EpisodeSpec(index=i, task=t, family=f, variant=episode_variant(args.seed, i),
                         seed=episode_seed(args.seed, i), image_size=args.image_size, cameras=args.cameras,
-                        expert=args.expert)
+                        expert=args.expert, pushes=args.pushes)
             for i, (t, f) in enumerate(zip(tasks, fams))]
 
 

@@ -33,6 +33,7 @@ from rsclviz.sim import arm
 from rsclviz.sim.env import CONTROL_HZ, TaskEnv, clip_action, expert_rng
 from rsclviz.sim.experts import make_expert
 from rsclviz.sim.feedback import make_feedback_expert
+from rsclviz.sim.pushes import Pushes, push_rng
 from rsclviz.sim.model import CAMERAS
 from rsclviz.sim.scene_view import SceneView
 from rsclviz.sim.scenes import FAMILIES
@@ -73,6 +74,7 @@ class EpisodeSpec:
     image_size: int = 96
     cameras: tuple[str, ...] = field(default=CAMERAS)
     expert: str = "scripted"
+    pushes: float = 0.0          # feedback expert only: push rate (`rsclviz.sim.pushes`; 0 = none)
 
 
 @dataclass
@@ -84,14 +86,16 @@ class Trajectory:
     success: bool
     success_info: dict[str, float]
     phases: list[dict[str, Any]]
+    pushes: list[list[int]] = field(default_factory=list)   # [start, stop) of the pushed steps
 
 
 EXPERTS = {"scripted": make_expert, "feedback": make_feedback_expert}
 
 
-def simulate(task: str, seed: int, expert: str = "scripted") -> Trajectory:
+def simulate(task: str, seed: int, expert: str = "scripted", pushes: float = 0.0) -> Trajectory:
     """Run the task's `expert` (a key of EXPERTS) from the seed's randomized initial state (no
-    rendering).
+    rendering); with `pushes` > 0 (feedback expert only) the arm is pushed off the expert's path
+    now and then (`rsclviz.sim.pushes`), the recorded actions staying the expert's.
 
     With one BLAS thread, whatever the caller's setting: multi-threaded OpenBLAS (seen with
     numpy 1.26's) rounds the experts' small IK products differently from one thread, so an
@@ -100,14 +104,17 @@ def simulate(task: str, seed: int, expert: str = "scripted") -> Trajectory:
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):
-        return _simulate(task, seed, expert)
+        return _simulate(task, seed, expert, pushes)
 
 
-def _simulate(task: str, seed: int, kind: str) -> Trajectory:
+def _simulate(task: str, seed: int, kind: str, rate: float = 0.0) -> Trajectory:
     env = TaskEnv(task, seed=seed, render=False)
     pos0 = env.data.site_xpos[env.model.site("tcp").id].copy()
     rot0 = env.data.site_xmat[env.model.site("tcp").id].reshape(3, 3).copy()
     expert = EXPERTS[kind](task, env.layout, (pos0, rot0), expert_rng(task, seed))
+    if rate > 0 and not hasattr(expert, "pushable"):
+        raise RsclvizError(f"pushes need the feedback expert (got {kind!r})")
+    pusher = Pushes(rate, push_rng(task, seed)) if rate > 0 else None
     cols = {k: np.empty((expert.length, len(v)), np.float64) for k, v in FEATURE_NAMES.items()}
     phases: list[dict[str, Any]] = []
     obs = env.observation()
@@ -119,14 +126,19 @@ def _simulate(task: str, seed: int, kind: str) -> Trajectory:
         cols["observation.state"][t] = obs["state"]
         cols["observation.joints"][t] = obs["joints"]
         cols["observation.environment_state"][t] = obs["env_state"]
+        pushable = pusher is not None and expert.pushable
+        phase = expert.i if pusher is not None else None
         action = clip_action(expert.act(obs))
         cols["action"][t] = action
+        if pusher is not None:   # never on the step that finishes a phase
+            action = clip_action(pusher.command(t, action, pushable and expert.i == phase))
         obs = env.step(action)
         cols["action.joints"][t] = env.joint_targets
     ok, info = env.success()
     env.close()
     feats = {k: v[:T].astype(np.float32) for k, v in cols.items()}
-    return Trajectory(feats, env.layout, ok, {k: round(float(v), 4) for k, v in info.items()}, phases)
+    return Trajectory(feats, env.layout, ok, {k: round(float(v), 4) for k, v in info.items()}, phases,
+                      pusher.spans() if pusher is not None else [])
 
 
 def episode_meta(spec: EpisodeSpec, traj: Trajectory) -> dict[str, Any]:
@@ -150,6 +162,8 @@ def episode_meta(spec: EpisodeSpec, traj: Trajectory) -> dict[str, Any]:
         "image_size": spec.image_size,
         "cameras": list(spec.cameras),
         "mujoco_version": mujoco.__version__,
+        # only with pushes: the meta of every other episode stays as it was
+        **({"push_rate": spec.pushes, "pushes": traj.pushes} if spec.pushes > 0 else {}),
     }
 
 
@@ -167,7 +181,7 @@ def render_features(task: str, layout: dict[str, Any], family: int, variant: int
 
 def generate_episode(spec: EpisodeSpec) -> Episode:
     """Simulate and draw one episode (deterministic in `spec`)."""
-    traj = simulate(spec.task, spec.seed, spec.expert)
+    traj = simulate(spec.task, spec.seed, spec.expert, spec.pushes)
     images = render_features(spec.task, traj.layout, spec.family, spec.variant, traj.features,
                              image_size=spec.image_size, cameras=spec.cameras)
     ep = Episode(index=spec.index, task=get_task(spec.task).instruction, features=traj.features,

@@ -7,7 +7,8 @@
                                           objects' true positions appended: S = 10 + LABEL_DIM)
     b["actions"]      float32 [B, H, A]   raw action chunk a_t .. a_{t+H-1}; past the episode end
                                           the last action is repeated ...
-    b["valid"]        bool    [B, H]      ... and marked invalid (False)
+    b["valid"]        bool    [B, H]      ... and marked invalid (False), as are the entries
+                                          recorded after a push (`push_valid`)
     b["next_action"]  float32 [B, A]      a_t (the "next single action" soft target)
 
 `global_rows(step, ...)` is the sampler: a fresh seeded permutation per epoch, consecutive global
@@ -70,7 +71,7 @@ class TrainData:
             ac = np.asarray(ep.features[ACTION_KEY], np.float32).reshape(ep.length, -1)
             t = np.arange(ep.length)
             idx = t[:, None] + np.arange(horizon)[None]
-            valid.append(idx < ep.length)
+            valid.append((idx < ep.length) & push_valid(ds.episode_meta(i).get("pushes"), ep.length, horizon))
             chunk.append(at + np.minimum(idx, ep.length - 1))
             states.append(st)
             actions.append(ac)
@@ -128,6 +129,21 @@ def check_oracle_dataset(ds) -> None:
         if not has_env or meta.get("task_name") not in TASKS or "layout" not in meta:
             raise RsclvizError(f"{ds.root}: oracle_objects needs a dataset made by `rsclviz generate` "
                                f"(episode {i} has no task layout or environment state)")
+
+
+def push_valid(spans: list[list[int]] | None, length: int, horizon: int) -> np.ndarray:
+    """bool [length, horizon]: False for chunk entry j of frame t when a push
+    (`rsclviz.sim.pushes`, spans [start, stop) from the episode's metadata) was executed at a
+    step in t .. t+j-1. Those recorded actions are the expert's commands at states the arm
+    reached by being pushed, not by executing the chunk's earlier actions, so they are not a
+    chunk the policy could execute; entry 0 (the expert's command at the frame's own state) always
+    counts. All True without pushes."""
+    from rsclviz.sim.pushes import pushed_steps
+
+    before = np.concatenate([[0], np.cumsum(pushed_steps(spans, length))])   # pushes in steps < k
+    t = np.arange(length)[:, None]
+    stop = np.minimum(t + np.arange(horizon)[None], length)
+    return before[stop] == before[t]
 
 
 def _oracle_states(ds, i: int, ep, st: np.ndarray) -> np.ndarray:
