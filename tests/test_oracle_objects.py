@@ -128,3 +128,43 @@ def test_an_oracle_model_trains_and_evaluates_and_a_foreign_dataset_is_refused(g
     assert main(["train", "--data", str(data), "--backbone", str(bb), "--out", str(tmp_path / "r3"),
                  "--config", str(toml)]) == 2
     assert "set rscl = false" in capsys.readouterr().err
+
+
+def test_oracle_noise_perturbs_only_present_objects_and_needs_the_oracle():
+    import torch
+
+    from rsclviz.train.trainer import oracle_noisy
+
+    with pytest.raises(RsclvizError, match="oracle_noise .* needs oracle_objects = true"):
+        TrainConfig.for_size("tiny", rscl=False, oracle_noise=0.01)
+    with pytest.raises(RsclvizError, match="oracle_noise must be <= 0.5"):
+        TrainConfig.for_size("tiny", rscl=False, oracle_objects=True, oracle_noise=1.0)
+    state = torch.zeros(4096, 10 + LABEL_DIM)
+    state[:, :10] = 0.3
+    state[:, 10:13] = 0.1                                # the reach target present, the rest absent
+    out = oracle_noisy(state, 0.02, seed=0, step=7, batch_size=4096)
+    d = out - state
+    assert torch.equal(d[:, :10], torch.zeros(4096, 10)) and torch.equal(d[:, 13:], torch.zeros(4096, LABEL_DIM - 3))
+    assert abs(d[:, 10:13].std().item() - 0.02) < 0.001 and abs(d[:, 10:13].mean().item()) < 0.001
+    # deterministic in (seed, step); a rank's half of the global batch is the global batch's half
+    assert torch.equal(out, oracle_noisy(state, 0.02, seed=0, step=7, batch_size=4096))
+    assert not torch.equal(out, oracle_noisy(state, 0.02, seed=0, step=8, batch_size=4096))
+    half = oracle_noisy(state[2048:], 0.02, seed=0, step=7, batch_size=4096, offset=2048)
+    assert torch.equal(half, out[2048:])
+
+
+def test_evaluation_noise_of_the_analysis_leaves_absent_objects_and_repeats_per_key():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "analyses"))
+    from oracle_noise import noisy
+
+    o = np.zeros(LABEL_DIM)
+    o[3:6] = [0.1, -0.2, 0.05]
+    a = noisy(o, 0.01, 0, (5, 2))
+    assert np.array_equal(a[[i for i in range(LABEL_DIM) if i not in (3, 4, 5)]], np.zeros(LABEL_DIM - 3))
+    assert not np.allclose(a[3:6], o[3:6]) and np.abs(a[3:6] - o[3:6]).max() < 0.06
+    np.testing.assert_array_equal(a, noisy(o, 0.01, 0, (5, 2)))
+    assert not np.array_equal(a, noisy(o, 0.01, 0, (5, 3)))
+    np.testing.assert_array_equal(noisy(o, 0.0, 0, (5, 2)), o)

@@ -71,6 +71,9 @@ class TrainConfig:
     #                                   annotated.oracle_objects) appended, so success measures the
     #                                   decoder given perfect perception; needs a generated dataset
     #                                   and rscl = false
+    oracle_noise: float = 0.0         # with oracle_objects: std (m) of Gaussian noise added to each
+    #                                   present object coordinate of every training sample (fresh
+    #                                   per step), to measure how precise perception must be
     perceived_objects: bool = False   # the state the decoder reads gets the frozen backbone's own
     #                                   estimates of the task objects (its grounding head,
     #                                   rsclviz.model.readout) relative to the TCP appended: the
@@ -165,6 +168,9 @@ class TrainConfig:
         if self.oracle_objects and self.rscl:
             bad("oracle_objects is an action-only diagnostic (RS-CL's soft targets are defined on the "
                 "proprioceptive state): set rscl = false (--no-rscl)")
+        check_number("oracle_noise", self.oracle_noise, 0, 0.5, where=w)
+        if self.oracle_noise > 0 and not self.oracle_objects:
+            bad("oracle_noise perturbs the oracle's object positions and needs oracle_objects = true")
         for name, hi in LIMITS.items():
             check_int(name, getattr(self, name), 1, hi, w)
         check_int("n_future_tokens", self.n_future_tokens, 0, LIMITS["horizon"], w)

@@ -394,6 +394,20 @@ def _run_steps(out: Path, model: nn.Module, vla: VLA, opt, names, tdata: TrainDa
     return first
 
 
+def oracle_noisy(state: torch.Tensor, std: float, seed: int, step: int, batch_size: int,
+                 offset: int = 0) -> torch.Tensor:
+    """An oracle model's training states [B, 10 + O] with Gaussian noise of `std` (m) on each
+    object coordinate that is present (absent objects are exactly 0 in the oracle's coding and
+    stay 0). Drawn for the global batch of `step` (its own stream: the other draws of the step
+    are unchanged) and sliced at this rank's `offset`."""
+    g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, 0x0B5]).generate_state(1)[0]))
+    n = torch.randn(batch_size, state.shape[1] - 10, generator=g)[offset:offset + len(state)]
+    out = state.clone()
+    obj = out[:, 10:]
+    out[:, 10:] = obj + std * n * (obj != 0)
+    return out
+
+
 def _step(step: int, model: nn.Module, vla: VLA, opt, tdata: TrainData, cfg: TrainConfig,
           dist: DistInfo) -> dict:
     """One optimisation step on this rank's share of global batch `step`; returns its record
@@ -407,6 +421,8 @@ def _step(step: int, model: nn.Module, vla: VLA, opt, tdata: TrainData, cfg: Tra
     s = sample_time(cfg.batch_size, np_rng, cfg.noise_beta_alpha, cfg.noise_beta_beta,
                     cfg.noise_s)[lo:lo + local_b]
     noise = torch.randn(cfg.batch_size, cfg.horizon, vla.action_dim, generator=g_noise)[lo:lo + local_b]
+    if cfg.oracle_noise > 0:
+        b["state"] = oracle_noisy(b["state"], cfg.oracle_noise, cfg.seed, step, cfg.batch_size, lo)
     state_n = vla.decoder_state(b["tokens"], b["state"])
     actions_n = vla.action_norm(b["actions"])
     aug = None
