@@ -25,7 +25,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from common import parser, write_markdown
+from common import evaluation_rollouts, parser, write_markdown
 
 DIST_BINS_CM = (0.0, 3.0, 6.0, 10.0, 20.0, np.inf)   # true TCP-object distance
 
@@ -85,11 +85,11 @@ def distance_rows(tab: dict[str, np.ndarray], name: str) -> list[list[str]]:
     return rows
 
 
-def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, batch: int = 8):
+def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int):
     """Closed-loop rollouts recording the readout at every re-plan -> (results, calls)."""
     import torch
 
-    from rsclviz.evaluate import _trained_image_size, checkpoint_policy, eval_episodes, rollout_batch
+    from rsclviz.evaluate import checkpoint_policy, eval_episodes
     from rsclviz.errors import RsclvizError
     from rsclviz.policy import load_policy
 
@@ -99,8 +99,7 @@ def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, batch: i
     act = checkpoint_policy(checkpoint, execute=16, seed=seed)
     cams = list(pol.backbone.cameras)
     calls: list[dict] = []
-    specs = eval_episodes(task, episodes, (0, 1, 2, 3), seed)
-    index = {s.seed: s.index for s in specs}
+    index = {s.seed: s.index for s in eval_episodes(task, episodes, (0, 1, 2, 3), seed)}
 
     def recording(images, obs, texts, keys):
         img = np.stack([np.stack([im[c] for c in cams]) for im in images])
@@ -113,11 +112,7 @@ def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, batch: i
                           "true": np.asarray(obs[j]["objects"], np.float64)})
         return act(images, obs, texts, keys)
 
-    size = _trained_image_size(pol.info)
-    results = []
-    for i in range(0, len(specs), batch):
-        results += rollout_batch(recording, specs[i:i + batch], image_size=size)
-    return results, calls
+    return evaluation_rollouts(pol, recording, task, episodes, seed)[1], calls
 
 
 def main() -> None:

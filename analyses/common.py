@@ -83,3 +83,18 @@ def save_success_panels(fig, axes, tasks: list[str], path: Path) -> list[Path]:
         return save_figure(fig, path)
     finally:
         plt.close(fig)
+
+
+def evaluation_rollouts(pol, policy, task: str, episodes: int, seed: int, batch: int = 8) -> tuple[list, list[dict]]:
+    """`rsclviz evaluate`'s episodes of (task, evaluation seed), in its consecutive groups of
+    `batch` (so outcomes match it), run with `policy` (a BatchPolicy, e.g. a wrapper around
+    `rsclviz.evaluate.checkpoint_policy`) at the image size run `pol` was trained on ->
+    (episode specs, one result per episode)."""
+    from rsclviz.evaluate import _trained_image_size, eval_episodes, rollout_batch
+
+    specs = eval_episodes(task, episodes, (0, 1, 2, 3), seed)
+    size = _trained_image_size(pol.info)
+    results: list[dict] = []
+    for i in range(0, len(specs), batch):
+        results += rollout_batch(policy, specs[i:i + batch], image_size=size)
+    return specs, results

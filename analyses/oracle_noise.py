@@ -18,7 +18,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from common import parser, write_markdown
+from common import evaluation_rollouts, parser, write_markdown
 
 STREAM = 0x0B5E
 
@@ -31,9 +31,9 @@ def noisy(objects: np.ndarray, std: float, seed: int, key: tuple[int, int]) -> n
     return o + std * g.standard_normal(o.shape) * (o != 0)
 
 
-def evaluate_noisy(checkpoint: Path, task: str, episodes: int, seed: int, std: float, batch: int = 8) -> list[dict]:
+def evaluate_noisy(checkpoint: Path, task: str, episodes: int, seed: int, std: float) -> list[dict]:
     from rsclviz.errors import RsclvizError
-    from rsclviz.evaluate import _trained_image_size, checkpoint_policy, eval_episodes, rollout_batch
+    from rsclviz.evaluate import checkpoint_policy
     from rsclviz.policy import load_policy
 
     pol = load_policy(checkpoint)
@@ -45,12 +45,7 @@ def evaluate_noisy(checkpoint: Path, task: str, episodes: int, seed: int, std: f
         obs = [dict(o, objects=noisy(o["objects"], std, seed, k)) for o, k in zip(obs, keys)]
         return act(images, obs, texts, keys)
 
-    specs = eval_episodes(task, episodes, (0, 1, 2, 3), seed)
-    size = _trained_image_size(pol.info)
-    out = []
-    for i in range(0, len(specs), batch):
-        out += rollout_batch(with_noise, specs[i:i + batch], image_size=size)
-    return out
+    return evaluation_rollouts(pol, with_noise, task, episodes, seed)[1]
 
 
 def main() -> None:
