@@ -157,3 +157,77 @@ def test_the_pipeline_refuses_perceived_objects_without_a_grounding_backbone():
     with pytest.raises(RsclvizError, match="perceived_objects reads the grounding backbone's head"):
         PipelineConfig(train_settings=(("perceived_objects", True),))
     PipelineConfig(backbone_objective="grounding", train_settings=(("perceived_objects", True),))   # accepted
+
+
+def test_truth_training_feeds_the_true_positions_of_each_frames_own_objects(generated, tmp_path, monkeypatch):
+    """perceived_training = "truth": in training the decoder reads each frame's own task objects at
+    their true positions (computed here from the layout and environment state, independently of
+    the trainer) and the head's estimates for the other tasks' objects; the saved model is an
+    ordinary perceived-objects model (it reads the head at evaluation), with RS-CL's soft targets
+    on the proprioceptive state alone."""
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.model.vla import VLA
+    from rsclviz.policy import load_policy
+    from rsclviz.sim.tasks.open_door import handle_pose
+    from rsclviz.train.trainer import train
+
+    data, gbb, _ = generated
+    ds = open_dataset(data)
+    truth, own = {}, {}
+    sl = label_slices()
+    for i in ds.episode_indices:
+        e, meta = ds.load_episode(i, images=False), ds.episode_meta(i)
+        st = np.array(e.features["observation.state"], np.float32)
+        env = np.array(e.features["observation.environment_state"], np.float32)
+        y, m = np.zeros((e.length, LABEL_DIM), np.float32), np.zeros(LABEL_DIM, bool)
+        if meta["task_name"] == "reach":
+            y[:, sl["target"]] = np.asarray(meta["layout"]["target"]) - st[:, :3]
+            m[sl["target"]] = True
+        elif meta["task_name"] == "pick_place":
+            y[:, sl["cube"]] = env[:, 1:4] - st[:, :3]
+            y[:, sl["place"]] = np.asarray(meta["layout"]["target_xy"]) - st[:, :2]
+            m[sl["cube"]] = m[sl["place"]] = True
+        else:
+            y[:, sl["handle"]] = np.stack([handle_pose(meta["layout"], float(a))[0] for a in env[:, 0]]) - st[:, :3]
+            m[sl["handle"]] = True
+        for t in range(e.length):
+            truth[(i, t)], own[(i, t)] = y[t], m
+    seen, decoder_state = [], VLA.decoder_state
+    monkeypatch.setattr(VLA, "decoder_state", lambda self, tokens, state, t=None, o=None:
+                        seen.append((self, tokens, state, t, o)) or decoder_state(self, tokens, state, t, o))
+    cfg = TrainConfig.for_size("tiny", steps=2, batch_size=8, perceived_objects=True,
+                               perceived_training="truth", ckpt_every=2)
+    s = train(data, gbb, tmp_path / "run", cfg, progress=False)
+    monkeypatch.undo()
+    assert s["last"]["rscl"] is not None and np.isfinite(s["last"]["loss"])
+    assert len(seen) == 2
+    from rsclviz.train.data import global_rows
+
+    n = sum(ds.episode_length(i) for i in ds.episode_indices)
+    keys = [(i, t) for i in ds.episode_indices for t in range(ds.episode_length(i))]
+    for step, (vla, tokens, state, t, o) in enumerate(seen, 1):
+        rows = global_rows(step, 8, n, cfg.seed)
+        want_truth = np.stack([truth[keys[r]] for r in rows])
+        want_own = np.stack([own[keys[r]] for r in rows])
+        assert state.shape == (8, 10)
+        np.testing.assert_array_equal(o.numpy(), want_own)
+        np.testing.assert_allclose(t.numpy()[want_own], want_truth[want_own], rtol=1e-5, atol=1e-6)
+        with torch.no_grad():
+            est = vla.readout(tokens, state)
+            got = decoder_state(vla, tokens, state, t, o)
+            want = torch.where(torch.from_numpy(want_own), torch.from_numpy(want_truth), est)
+        torch.testing.assert_close(got[:, 10:], vla.object_norm(want))
+        assert not torch.allclose(got[:, 10:], decoder_state(vla, tokens, state)[:, 10:])   # not the head
+    pol = load_policy(tmp_path / "run")
+    assert pol.config.perceived_training == "truth" and pol.vla.readout is not None
+    _, imgs, st, task = _frames(data, 2)
+    tokens = pol.encode(imgs, [task] * 2)
+    torch.testing.assert_close(pol.vla.decoder_state(tokens, torch.from_numpy(st)),
+                               s["vla"].decoder_state(tokens, torch.from_numpy(st)))
+
+
+def test_truth_training_needs_perceived_objects():
+    with pytest.raises(RsclvizError, match="needs perceived_objects = true"):
+        TrainConfig.for_size("tiny", perceived_training="truth")
+    with pytest.raises(RsclvizError, match="perceived_training"):
+        TrainConfig.for_size("tiny", perceived_objects=True, perceived_training="oracle")

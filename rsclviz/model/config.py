@@ -27,6 +27,7 @@ SOFT_TARGETS = ("state", "none", "next_action", "next_action_seq")
 AUGMENTATIONS = ("view", "token", "feature", "span", "none")
 LAMBDA_SCHEDULES = ("cosine", "constant")
 ACTION_NORMS = ("min_max", "mean_std")
+PERCEIVED_TRAINING = ("head", "truth")
 
 
 def read_toml(path: str | os.PathLike) -> dict[str, Any]:
@@ -79,6 +80,14 @@ class TrainConfig:
     #                                   rsclviz.model.readout) relative to the TCP appended: the
     #                                   oracle's coding, from the frames alone; needs a grounding
     #                                   backbone with its head
+    perceived_training: str = "head"  # what that input holds in training: "head" (the head's
+    #                                   estimates, as at evaluation) | "truth" (each training
+    #                                   frame's own task objects at their true positions, from the
+    #                                   generator's metadata; the head's estimates for the other
+    #                                   tasks' objects). Evaluation always reads the head. Measured
+    #                                   (oracle with noise, issue 11): a decoder trained on noisy
+    #                                   positions relies on them less, costing more than the same
+    #                                   noise at the decision only
     # -- RS-CL -------------------------------------------------------------------------------
     rscl: bool = True
     tau: float = 0.2
@@ -169,6 +178,10 @@ class TrainConfig:
             bad("oracle_objects is an action-only diagnostic (RS-CL's soft targets are defined on the "
                 "proprioceptive state): set rscl = false (--no-rscl)")
         check_number("oracle_noise", self.oracle_noise, 0, 0.5, where=w)
+        check_choice("perceived_training", self.perceived_training, PERCEIVED_TRAINING, w)
+        if self.perceived_training != "head" and not self.perceived_objects:
+            bad(f"perceived_training = {self.perceived_training!r} sets what the perceived objects' "
+                "input holds in training and needs perceived_objects = true")
         if self.oracle_noise > 0 and not self.oracle_objects:
             bad("oracle_noise perturbs the oracle's object positions and needs oracle_objects = true")
         for name, hi in LIMITS.items():

@@ -53,13 +53,19 @@ class VLA(nn.Module):
         extra = readout.dim if readout is not None else 0
         self.dit = ActionDecoder(cfg, d_cond, self.state_dim + extra, self.action_dim)
 
-    def decoder_state(self, tokens: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    def decoder_state(self, tokens: torch.Tensor, state: torch.Tensor,
+                      truth: torch.Tensor | None = None, owners: torch.Tensor | None = None) -> torch.Tensor:
         """Raw states [B, S] (and the tokens [B, N, d] a readout reads) -> the normalised state
-        the decoder reads [B, S (+ O)]."""
+        the decoder reads [B, S (+ O)]. With `truth` [B, O] (objects - TCP, as the readout's) and
+        `owners` bool [B, O], the readout's estimates are replaced by `truth` where `owners` is
+        True (training with perceived_training = "truth")."""
         state_n = self.state_norm(state)
         if self.readout is None:
             return state_n
-        return torch.cat([state_n, self.object_norm(self.readout(tokens, state))], dim=1)
+        obj = self.readout(tokens, state)
+        if truth is not None:
+            obj = torch.where(owners, truth, obj)
+        return torch.cat([state_n, self.object_norm(obj)], dim=1)
 
     # -- representations ------------------------------------------------------------------------
     def embed(self, tokens: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -10,6 +10,8 @@
     b["valid"]        bool    [B, H]      ... and marked invalid (False), as are the entries
                                           recorded after a push (`push_valid`)
     b["next_action"]  float32 [B, A]      a_t (the "next single action" soft target)
+    b["owners"]       bool    [B, O]      with `owners` set: the label coordinates of each frame's
+                                          own task objects (perceived_training = "truth")
 
 `global_rows(step, ...)` is the sampler: a fresh seeded permutation per epoch, consecutive global
 batches, the last incomplete batch dropped; a function of (seed, step) only, so resuming and
@@ -50,6 +52,8 @@ class TrainData:
     tokens_fn: Callable[[np.ndarray], torch.Tensor]
     view_slices: list[tuple[int, int]]
     text_slice: tuple[int, int]
+    owners: np.ndarray | None = None   # [M, O] bool: a frame's own task objects (perceived_training
+    #                                    = "truth", `trainer.object_owners`); batches then carry it
 
     def __len__(self) -> int:
         return len(self.states)
@@ -114,7 +118,8 @@ class TrainData:
                 "state": torch.from_numpy(self.states[rows]),
                 "actions": torch.from_numpy(self.actions[self.chunk[rows]]),
                 "valid": torch.from_numpy(self.valid[rows]),
-                "next_action": torch.from_numpy(self.actions[rows])}
+                "next_action": torch.from_numpy(self.actions[rows]),
+                **({} if self.owners is None else {"owners": torch.from_numpy(self.owners[rows])})}
 
 
 def check_oracle_dataset(ds) -> None:

@@ -231,12 +231,13 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
     n_frames = sum(ds.episode_length(i) for i in ds.episode_indices)
     if n_frames < cfg.batch_size:
         raise RsclvizError(f"{ds.root}: {n_frames} frames, fewer than the batch_size {cfg.batch_size}")
-    if cfg.oracle_objects:
+    truth = cfg.oracle_objects or cfg.perceived_training == "truth"   # true positions in the states
+    if truth:
         check_oracle_dataset(ds)   # before the frames are encoded
     if cfg.perceived_objects:
         object_readout(backbone, bb, len(bb.cameras))   # refused before the frames are encoded
     if not use_cache:
-        return (ds, bb, TrainData.from_backbone(ds, bb, cfg.horizon, cfg.oracle_objects),
+        return (ds, bb, _with_owners(ds, TrainData.from_backbone(ds, bb, cfg.horizon, truth), cfg),
                 {"path": None, "status": "disabled (re-encoding every batch)"})
     root = Path(cache_dir) if cache_dir is not None else Path(backbone) / "cache"
     if dist.is_main:
@@ -244,8 +245,16 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
     barrier(dist)
     if not dist.is_main:
         cache = FeatureCache.open_or_build(ds, bb, root, build=False)
-    return (ds, bb, TrainData.from_cache(ds, cache, cfg.horizon, cfg.oracle_objects),
+    return (ds, bb, _with_owners(ds, TrainData.from_cache(ds, cache, cfg.horizon, truth), cfg),
             {"path": os.fspath(cache.path), "key": cache.key, "status": cache.status})
+
+
+def _with_owners(ds, tdata: TrainData, cfg: TrainConfig) -> TrainData:
+    """With perceived_training = "truth", the training data's `owners` (`object_owners`): which
+    of each frame's object coordinates the decoder reads at their true positions."""
+    if cfg.perceived_objects and cfg.perceived_training == "truth":
+        tdata.owners = object_owners(ds, tdata)
+    return tdata
 
 
 def _model(ds, bb, cfg: TrainConfig, tdata: TrainData, backbone=None) -> VLA:
@@ -423,7 +432,11 @@ def _step(step: int, model: nn.Module, vla: VLA, opt, tdata: TrainData, cfg: Tra
     noise = torch.randn(cfg.batch_size, cfg.horizon, vla.action_dim, generator=g_noise)[lo:lo + local_b]
     if cfg.oracle_noise > 0:
         b["state"] = oracle_noisy(b["state"], cfg.oracle_noise, cfg.seed, step, cfg.batch_size, lo)
-    state_n = vla.decoder_state(b["tokens"], b["state"])
+    if "owners" in b:   # perceived_training = "truth": the states carry the true positions
+        state_n = vla.decoder_state(b["tokens"], b["state"][:, :vla.state_dim],
+                                    b["state"][:, vla.state_dim:], b["owners"])
+    else:
+        state_n = vla.decoder_state(b["tokens"], b["state"])
     actions_n = vla.action_norm(b["actions"])
     aug = None
     if cfg.rscl:
@@ -445,7 +458,7 @@ def _step(step: int, model: nn.Module, vla: VLA, opt, tdata: TrainData, cfg: Tra
     if cfg.rscl:
         zg, zag = gather_keep_grad(z, dist), gather_keep_grad(z_aug, dist)
         bg = tdata.batch(rows_g) if dist.enabled else b
-        w = soft_targets(cfg.soft_target, cfg.beta, state=vla.state_norm(bg["state"]),
+        w = soft_targets(cfg.soft_target, cfg.beta, state=vla.state_norm(bg["state"][:, :vla.state_dim]),
                          next_action=vla.action_norm(bg["next_action"]),
                          action_seq=vla.action_norm(bg["actions"]), gamma=cfg.dtw_gamma,
                          batch_size=cfg.batch_size)
