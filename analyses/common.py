@@ -61,6 +61,9 @@ def table_lines(header: list[str], rows: list[list[str]]) -> list[str]:
 def provenance(report: dict, run: Path) -> str:
     p = report.get("pipeline", {})
     ds = p.get("dataset", {})
+    if not ds and report.get("representations"):   # an `rsclviz analyze` report: its first row's extraction
+        row = report["representations"][0]
+        ds = {"episodes": row.get("n_episodes", "?"), "stride": (row.get("meta") or {}).get("stride", "?")}
     seeds = report.get("seeds") or p.get("config", {}).get("seeds")
     return (f"measured on {run} ({ds.get('episodes', '?')} episodes, stride {ds.get('stride', '?')}, "
             f"training seeds {seeds}); 95% bootstrap intervals over episodes")

@@ -6,6 +6,14 @@ Reads a multi-seed pipeline run, e.g.
     rsclviz pipeline --preset quick --out runs/seeds --seeds 0,1,2 --rscl-reductions mean,sum --evaluate 20
     python analyses/rscl_seeds.py --run runs/seeds
 
+or models trained and evaluated by hand, one `rsclviz analyze` output per training seed (each
+listing the same kinds of model; rows are named from each checkpoint's config), e.g.
+
+    rsclviz train ... --seed S --out AO_S --no-rscl; rsclviz train ... --seed S --out RSCL_S
+    rsclviz evaluate AO_S --task reach --execute 4 --out AO_S/eval_e4_reach   # any subdirectory
+    rsclviz analyze AO_S RSCL_S --data D --out AN_S
+    python analyses/rscl_seeds.py --analyze AN_0 AN_1 AN_2 --execute 16,4
+
 and writes `rscl_seeds.md` / `rscl_seeds.json`:
 - the representation table, mean +- sd over seeds (scene and task-progress KNN accuracy, CKNNA with
   every neighbour and CKNNA with same-episode neighbours excluded);
@@ -20,6 +28,9 @@ The paper's numbers are anchors, printed by `knn_phase_table.py` and `representa
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -95,43 +106,139 @@ def success_cells(evals: dict[int, dict], tasks: list[str]) -> list[str]:
     return cells
 
 
-def main() -> None:
-    args = parser(__doc__).parse_args()
-    from rsclviz.train.checkpoint import read_metrics
+class Model(NamedTuple):
+    """One trained model over seeds: its pipeline kind and report title, its run directory per
+    seed, and its evaluations {E: {seed: {task: eval.json}}} (E: actions executed per chunk)."""
+    kind: str
+    title: str
+    runs: dict[int, Path]
+    evals: dict[int, dict[int, dict[str, dict]]]
 
-    rep = load_report(args.run)
-    cfg = rep.get("pipeline", {}).get("config", {})
-    seeds = list(cfg.get("seeds") or [0])
+
+def _read_evals(dirs: dict[int, Path]) -> dict[int, dict[int, dict[str, dict]]]:
+    """{E: {seed: {task: eval.json}}} of the eval.json files in each seed's directory (one
+    subdirectory per evaluation), grouped by their protocol's execution horizon."""
+    out: dict[int, dict[int, dict[str, dict]]] = {}
+    for seed, d in dirs.items():
+        for f in sorted(d.glob("*/eval.json")):
+            e = json.loads(f.read_text())
+            horizon = int(e["protocol"].get("execute", 16))
+            task = e["protocol"].get("task", f.parent.name)
+            if task in out.setdefault(horizon, {}).setdefault(seed, {}):
+                sys.exit(f"{f}: a second evaluation of {task} with {horizon} actions per chunk "
+                         f"for training seed {seed}")
+            out[horizon][seed][task] = e
+    return out
+
+
+def pipeline_models(run: Path) -> tuple[dict, list[int], list[Model]]:
+    """The report, seeds and models of a `rsclviz pipeline` output (its eval/<kind>-seed<s>/)."""
     from rsclviz.pipeline import PipelineConfig
 
-    models = PipelineConfig(rscl_reductions=tuple(cfg.get("rscl_reductions") or ("mean",))).models()
-    result: dict = {"run": str(args.run), "seeds": seeds, "models": {}}
-    tasks = sorted({p.name for s in seeds for kind, _, _ in models
-                    for p in (args.run / "eval" / f"{kind}-seed{s}").glob("*") if (p / "eval.json").is_file()})
-    succ_rows, opt_rows, horizons = [], [], set()
-    for kind, title, _ in models:
-        evals, gaps = {}, []
-        for s in seeds:
-            ev_dir = args.run / "eval" / f"{kind}-seed{s}"
-            evals[s] = {t: json.loads((ev_dir / t / "eval.json").read_text()) for t in tasks
-                        if (ev_dir / t / "eval.json").is_file()}
-            metrics = args.run / "runs" / f"{kind}-seed{s}" / "metrics.jsonl"
-            if metrics.is_file():
-                gaps.append(loss_gaps(read_metrics(metrics)))
-        result["models"][kind] = {"title": title, "optimisation": gaps, "success": {
-            s: {t: {k: e[k] for k in ("successes", "episodes", "success_rate", "ci95")} for t, e in ev.items()}
-            for s, ev in evals.items()}}
-        horizons |= {e["protocol"].get("execute", 16) for ev in evals.values() for e in ev.values()}
-        if tasks:
-            succ_rows.append([title] + success_cells(evals, tasks))
+    rep = load_report(run)
+    cfg = rep.get("pipeline", {}).get("config", {})
+    seeds = list(cfg.get("seeds") or [0])
+    kinds = PipelineConfig(rscl_reductions=tuple(cfg.get("rscl_reductions") or ("mean",))).models()
+    models = [Model(kind, title, {s: run / "runs" / f"{kind}-seed{s}" for s in seeds},
+                    _read_evals({s: run / "eval" / f"{kind}-seed{s}" for s in seeds}))
+              for kind, title, _ in kinds]
+    return rep, seeds, models
+
+
+def _kind_of(checkpoint: Path) -> tuple[str, str, int]:
+    """(pipeline kind, report title, training seed) of an rsclviz run, from its config.json."""
+    from rsclviz.pipeline import ACTION_ONLY, RSCL_MODELS
+
+    path = checkpoint / "config.json"
+    if not path.is_file():
+        sys.exit(f"{path}: not found; the analyze report names a checkpoint that is not here")
+    cfg = json.loads(path.read_text())["config"]
+    kind, title, _ = RSCL_MODELS[cfg.get("rscl_reduction", "mean")] if cfg.get("rscl") else ACTION_ONLY
+    return kind, title, int(cfg["seed"])
+
+
+def analyze_models(dirs: list[Path]) -> tuple[dict, list[int], list[Model]]:
+    """The models of per-seed `rsclviz analyze CKPT...` outputs, one directory per training seed,
+    each listing the same kinds of checkpoint in the same order. Every checkpoint row is renamed
+    to its model's title; its evaluations are the run's own subdirectories holding an eval.json
+    (`rsclviz evaluate RUN ... --out RUN/<name>`). Returns the report aggregated over seeds
+    (`rsclviz.pipeline.aggregate_seeds`: mean, sd and per-seed values)."""
+    from rsclviz.pipeline import aggregate_seeds
+
+    per_seed: dict[int, dict] = {}
+    order: list[tuple[str, ...]] = []
+    found: dict[str, tuple[str, dict[int, Path]]] = {}
+    for d in dirs:
+        rep = load_report(d)
+        sig, seeds = [], set()
+        for row in rep["representations"]:
+            meta = row.get("meta") or {}
+            if meta.get("layer") == "adapter" and meta.get("checkpoint"):
+                ckpt = Path(meta["checkpoint"])
+                kind, row["name"], seed = _kind_of(ckpt)
+                seeds.add(seed)
+                found.setdefault(kind, (row["name"], {}))[1][seed] = ckpt
+                sig.append(kind)
+            else:
+                sig.append(row["name"])
+        if len(seeds) != 1:
+            sys.exit(f"{d}: its checkpoints come from training seeds {sorted(seeds)}; give one "
+                     "analyze output per training seed")
+        seed = seeds.pop()
+        if seed in per_seed:
+            sys.exit(f"{d}: a second analyze output for training seed {seed}")
+        if order and tuple(sig) != order[0]:
+            sys.exit(f"{d}: its rows {sig} differ from those of {dirs[0]} {list(order[0])}")
+        order.append(tuple(sig))
+        per_seed[seed] = rep
+    seeds = sorted(per_seed)
+    rep = per_seed[seeds[0]] if len(seeds) == 1 else aggregate_seeds(per_seed)
+    rep["seeds"] = seeds
+    models = [Model(kind, title, runs, _read_evals(runs)) for kind, (title, runs) in found.items()]
+    return rep, seeds, models
+
+
+def main() -> None:
+    ap = parser(__doc__)
+    ap.add_argument("--analyze", type=Path, nargs="+",
+                    help="instead of --run: per-seed `rsclviz analyze` outputs of trained checkpoints, "
+                         "one per training seed; the evaluations are read from each run's subdirectories")
+    ap.add_argument("--execute", default="",
+                    help="comma list of execution horizons E to tabulate (default: every one evaluated)")
+    args = ap.parse_args()
+    from rsclviz.train.checkpoint import read_metrics
+
+    rep, seeds, models = analyze_models(args.analyze) if args.analyze else pipeline_models(args.run)
+    source = args.analyze[0] if args.analyze else args.run
+    result: dict = {"run": str(args.run) if not args.analyze else [str(d) for d in args.analyze],
+                    "seeds": seeds, "models": {}}
+    if args.execute:
+        keep = {int(e) for e in args.execute.split(",") if e.strip()}
+        models = [m._replace(evals={h: ev for h, ev in m.evals.items() if h in keep}) for m in models]
+    horizons = sorted({h for m in models for h in m.evals})
+    tasks = sorted({t for m in models for ev in m.evals.values() for per in ev.values() for t in per})
+    succ_rows, opt_rows = [], []
+    for m in models:
+        gaps = [loss_gaps(read_metrics(m.runs[s] / "metrics.jsonl")) for s in seeds
+                if s in m.runs and (m.runs[s] / "metrics.jsonl").is_file()]
+        brief = lambda ev: {s: {t: {k: e[k] for k in ("successes", "episodes", "success_rate", "ci95")}  # noqa: E731
+                                for t, e in per.items()} for s, per in ev.items()}
+        result["models"][m.kind] = {"title": m.title, "optimisation": gaps,
+                                    "success": brief(m.evals[horizons[-1]]) if horizons and horizons[-1] in m.evals else {},
+                                    "success_by_execute": {h: brief(ev) for h, ev in m.evals.items()}}
         if gaps:
-            opt = [title, mean_sd([g["fm_final"] for g in gaps], digits=3)]
+            opt = [m.title, mean_sd([g["fm_final"] for g in gaps], digits=3)]
             if "gap_ratio" in gaps[0]:
                 opt += [mean_sd([g["rscl_start"] for g in gaps], digits=3), mean_sd([g["rscl_end"] for g in gaps], digits=3),
                         mean_sd([g["floor_end"] for g in gaps], digits=3), mean_sd([g["gap_ratio"] for g in gaps], digits=2)]
             else:
                 opt += ["", "", "", ""]
             opt_rows.append(opt)
+    for h in reversed(horizons):   # the paper's protocol (16) first
+        for m in models:
+            if h in m.evals:
+                label = m.title if len(horizons) == 1 else f"{m.title}, E = {h}"
+                succ_rows.append([label] + success_cells(m.evals[h], tasks))
     from rsclviz.io import write_json, write_text
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -139,14 +246,15 @@ def main() -> None:
     lines = ["# RS-CL against action-only over seeds", "", "## Representations", ""]
     lines += table_lines(["Representation", "scene acc. (%)", "task-progress acc. (%)", "CKNNA",
                           "CKNNA cross-episode"], representation_rows(rep, len(seeds)))
-    lines += ["", f"- {provenance(rep, args.run).split(';')[0]}", "- mean ± sd over the training seeds (sd with ddof 1)",
+    lines += ["", f"- {provenance(rep, source).split(';')[0]}", "- mean ± sd over the training seeds (sd with ddof 1)",
               "- CKNNA cross-episode: same-episode neighbours excluded"]
     if succ_rows:
         lines += ["", "## Closed-loop success per task (pooled over seeds)", ""]
         lines += table_lines(["model"] + tasks, succ_rows)
-        lines += ["", "- 95% Wilson intervals on the pooled counts; the models of training seed s meet the "
-                  "same initial states, those of evaluation seed s",
-                  f"- {' / '.join(map(str, sorted(horizons)))} of each predicted chunk's 16 actions executed before re-planning"]
+        lines += ["", "- 95% Wilson intervals on the pooled counts; the models of one training seed meet the "
+                  "same initial states",
+                  f"- {' / '.join(map(str, horizons))} of each predicted chunk's 16 actions executed before re-planning"
+                  + (" (E)" if len(horizons) > 1 else "")]
     if opt_rows:
         lines += ["", f"## Optimisation (means over the first / last {WINDOW} steps)", ""]
         lines += table_lines(["model", "final L_FM", "L_RS-CL start", "L_RS-CL end", "floor (end)",
@@ -156,6 +264,7 @@ def main() -> None:
     write_text(args.out / "rscl_seeds.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"\nwrote {args.out / 'rscl_seeds.md'}")
+
 
 if __name__ == "__main__":
     main()

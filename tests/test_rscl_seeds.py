@@ -48,3 +48,89 @@ def test_mean_sd_and_rows_of_one_and_several_seeds():
     one = {"name": "x", "scene_accuracy": {"value": 0.5}, "phase_accuracy": None,
            "cknna": {"value": 0.25, "cross_episode": {"value": 0.125}}}
     assert representation_rows({"representations": [one]}, 1) == [["x", "50.0", "n/a", "0.250", "0.125"]]
+
+
+def _hand_run(root: Path, name: str, seed: int, rscl: bool, reduction: str, evals: dict) -> Path:
+    """A trained run as `rsclviz train` + `rsclviz evaluate` leave it: config.json, metrics.jsonl
+    and one eval.json per evaluation subdirectory. evals: {(task, E): successes of 10}."""
+    import json
+
+    run = root / name
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"config": {"seed": seed, "rscl": rscl, "rscl_reduction": reduction}}))
+    log = [{"step": i + 1, "fm": 0.5, "rscl": 4.0 if rscl else None, "rscl_floor": 3.0 if rscl else None}
+           for i in range(20)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in log))
+    for (task, horizon), k in evals.items():
+        d = run / f"eval_e{horizon}_{task}"
+        d.mkdir()
+        (d / "eval.json").write_text(json.dumps({"protocol": {"task": task, "execute": horizon}, "successes": k,
+                                                 "episodes": 10, "success_rate": k / 10, "ci95": [0, 1]}))
+    return run
+
+
+def _analyze_report(root: Path, name: str, rows: list[tuple[str, Path | None, float]]) -> Path:
+    """An `rsclviz analyze` output: report.json with one row per (name, checkpoint or None, value)."""
+    import json
+
+    d = root / name
+    d.mkdir()
+    reps = []
+    for row_name, ckpt, v in rows:
+        meta = {"layer": "adapter", "checkpoint": str(ckpt), "stride": 16} if ckpt else {"stride": 16}
+        reps.append({"name": row_name, "meta": meta, "n_episodes": 8, "scene_accuracy": {"value": v},
+                     "phase_accuracy": {"value": v / 2},
+                     "cknna": {"value": v / 4, "cross_episode": {"value": v / 8}}})
+    (d / "report.json").write_text(json.dumps({"representations": reps}))
+    return d
+
+
+def test_hand_trained_models_are_named_from_their_configs_and_pooled_over_seeds(tmp_path):
+    from rscl_seeds import analyze_models
+
+    dirs = []
+    for seed, (ao, rs) in enumerate([(0.4, 0.6), (0.6, 1.0)]):
+        a = _hand_run(tmp_path, f"ao{seed}", seed, False, "mean", {("reach", 16): 3 + seed, ("reach", 4): 5})
+        r = _hand_run(tmp_path, f"rs{seed}", seed, True, "sum", {("reach", 16): 7})
+        dirs.append(_analyze_report(tmp_path, f"an{seed}", [("pre-trained backbone", None, 0.2),
+                                                            (f"ao{seed}", a, ao), (f"rs{seed}", r, rs)]))
+    rep, seeds, models = analyze_models(dirs)
+    assert seeds == [0, 1]
+    assert [r["name"] for r in rep["representations"]] == ["pre-trained backbone", "action prediction only",
+                                                           "RS-CL (sum over anchors)"]
+    rows = representation_rows(rep, 2)
+    assert rows[1][1] == "50.0 ± 14.1" and rows[2][1] == "80.0 ± 28.3" and rows[0][1] == "20.0 ± 0.0"
+    assert [(m.kind, sorted(m.runs)) for m in models] == [("action_only", [0, 1]), ("rscl_sum", [0, 1])]
+    ao = models[0]
+    assert sorted(ao.evals) == [4, 16] and ao.evals[16][1]["reach"]["successes"] == 4
+    assert success_cells(ao.evals[16], ["reach"])[0].startswith("7/20 = 35.0% [")
+    assert success_cells(models[1].evals[16], ["reach"])[0].endswith("(seeds: 7, 7)")
+
+
+def test_hand_trained_reports_must_be_one_per_seed_with_the_same_rows(tmp_path):
+    from rscl_seeds import analyze_models
+
+    a0 = _hand_run(tmp_path, "a0", 0, False, "mean", {})
+    r0 = _hand_run(tmp_path, "r0", 0, True, "mean", {})
+    a1 = _hand_run(tmp_path, "a1", 1, False, "mean", {})
+    both = _analyze_report(tmp_path, "both", [("a0", a0, 0.5), ("r0", r0, 0.5)])
+    twice = _analyze_report(tmp_path, "twice", [("a0", a0, 0.5), ("r0", r0, 0.5)])
+    short = _analyze_report(tmp_path, "short", [("a1", a1, 0.5)])
+    mixed = _analyze_report(tmp_path, "mixed", [("a0", a0, 0.5), ("a1", a1, 0.5)])
+    with pytest.raises(SystemExit, match="a second analyze output for training seed 0"):
+        analyze_models([both, twice])
+    with pytest.raises(SystemExit, match="differ from those of"):
+        analyze_models([both, short])
+    with pytest.raises(SystemExit, match=r"training seeds \[0, 1\]"):
+        analyze_models([mixed])
+
+
+def test_two_evaluations_of_one_task_and_horizon_are_refused(tmp_path):
+    import shutil
+
+    from rscl_seeds import analyze_models
+
+    a0 = _hand_run(tmp_path, "a0", 0, False, "mean", {("reach", 16): 3})
+    shutil.copytree(a0 / "eval_e16_reach", a0 / "eval_reach")
+    with pytest.raises(SystemExit, match="a second evaluation of reach with 16 actions per chunk"):
+        analyze_models([_analyze_report(tmp_path, "an", [("a0", a0, 0.5)])])
