@@ -145,6 +145,12 @@ def pipeline_models(run: Path) -> tuple[dict, list[int], list[Model]]:
     return rep, seeds, models
 
 
+def _brief(evals: dict[int, dict[str, dict]]) -> dict[int, dict[str, dict]]:
+    """{seed: {task: eval.json}} -> the same with each evaluation's counts and interval only."""
+    return {s: {t: {k: e[k] for k in ("successes", "episodes", "success_rate", "ci95")} for t, e in per.items()}
+            for s, per in evals.items()}
+
+
 def _kind_of(checkpoint: Path) -> tuple[str, str, int]:
     """(pipeline kind, report title, training seed) of an rsclviz run, from its config.json."""
     from rsclviz.pipeline import ACTION_ONLY, RSCL_MODELS
@@ -166,7 +172,7 @@ def analyze_models(dirs: list[Path]) -> tuple[dict, list[int], list[Model]]:
     from rsclviz.pipeline import aggregate_seeds
 
     per_seed: dict[int, dict] = {}
-    order: list[tuple[str, ...]] = []
+    first: tuple[str, ...] | None = None   # the first output's rows: every other must list the same
     found: dict[str, tuple[str, dict[int, Path]]] = {}
     for d in dirs:
         rep = load_report(d)
@@ -187,9 +193,9 @@ def analyze_models(dirs: list[Path]) -> tuple[dict, list[int], list[Model]]:
         seed = seeds.pop()
         if seed in per_seed:
             sys.exit(f"{d}: a second analyze output for training seed {seed}")
-        if order and tuple(sig) != order[0]:
-            sys.exit(f"{d}: its rows {sig} differ from those of {dirs[0]} {list(order[0])}")
-        order.append(tuple(sig))
+        if first is not None and tuple(sig) != first:
+            sys.exit(f"{d}: its rows {sig} differ from those of {dirs[0]} {list(first)}")
+        first = first or tuple(sig)
         per_seed[seed] = rep
     seeds = sorted(per_seed)
     rep = per_seed[seeds[0]] if len(seeds) == 1 else aggregate_seeds(per_seed)
@@ -221,11 +227,9 @@ def main() -> None:
     for m in models:
         gaps = [loss_gaps(read_metrics(m.runs[s] / "metrics.jsonl")) for s in seeds
                 if s in m.runs and (m.runs[s] / "metrics.jsonl").is_file()]
-        brief = lambda ev: {s: {t: {k: e[k] for k in ("successes", "episodes", "success_rate", "ci95")}  # noqa: E731
-                                for t, e in per.items()} for s, per in ev.items()}
         result["models"][m.kind] = {"title": m.title, "optimisation": gaps,
-                                    "success": brief(m.evals[horizons[-1]]) if horizons and horizons[-1] in m.evals else {},
-                                    "success_by_execute": {h: brief(ev) for h, ev in m.evals.items()}}
+                                    "success": _brief(m.evals[horizons[-1]]) if horizons and horizons[-1] in m.evals else {},
+                                    "success_by_execute": {h: _brief(ev) for h, ev in m.evals.items()}}
         if gaps:
             opt = [m.title, mean_sd([g["fm_final"] for g in gaps], digits=3)]
             if "gap_ratio" in gaps[0]:

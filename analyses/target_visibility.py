@@ -20,6 +20,7 @@ Usage:
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -72,8 +73,6 @@ def visibility_rows(pixels: dict[int, dict[str, int]], failures: dict[int, int],
 
 def run_failures(runs: list[Path], seed: int, execute: int, episodes: int) -> dict[int, int]:
     """{episode index: runs that failed it} from each run's reach evaluation with this protocol."""
-    import sys
-
     failures: dict[int, int] = {}
     for run in runs:
         found = [e for f in sorted(run.glob("*/eval.json")) for e in [json.loads(f.read_text())]
