@@ -15,9 +15,15 @@ Reports, in cm, split by the episode's outcome:
   far the head says it is (a policy that goes where it is told ends about the head's error
   away; one that stops short while the head says how far it is has not used what it read).
 
+`--feed truth` rolls the same model out with the simulator's positions of the task's own objects
+in place of the head's estimates (the other objects' estimates, unused by the task, stay the
+head's, as in training with `perceived_training = "truth"`); the tokens, state, noise and episodes
+are unchanged, so its successes against `--feed head`'s split the failures into the head's and
+the decoder's. The table still compares the head with the truth at each re-plan.
+
 Usage:
     python analyses/closed_loop_perception.py --checkpoint RUN --task reach [--episodes 100]
-        [--seed 0] [--out analyses/out]
+        [--seed 0] [--feed head|truth] [--out analyses/out]
 """
 
 from __future__ import annotations
@@ -85,8 +91,54 @@ def distance_rows(tab: dict[str, np.ndarray], name: str) -> list[list[str]]:
     return rows
 
 
-def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int):
-    """Closed-loop rollouts recording the readout at every re-plan -> (results, calls)."""
+def owners_mask(task: str) -> np.ndarray:
+    """bool [L]: the label coordinates of `task`'s own objects."""
+    from rsclviz.sim.annotated import LABEL_DIM
+
+    m = np.zeros(LABEL_DIM, bool)
+    for sl in task_slices(task).values():
+        m[sl] = True
+    return m
+
+
+def truth_fed_policy(pol, owners: np.ndarray, seed: int, execute: int = 16):
+    """A BatchPolicy running the loaded perceived-objects policy `pol` as
+    `rsclviz.evaluate.checkpoint_policy` does (same noise per re-plan key, first `execute`
+    actions), except that the decoder reads the observation's true `objects` (objects - TCP, the
+    readout's coding) where `owners` [L] is True, and the head's estimates elsewhere."""
+    import functools
+
+    import torch
+
+    from rsclviz.evaluate import noise_seed
+
+    cams, vla = list(pol.backbone.cameras), pol.vla
+    horizon, adim = pol.config.horizon, vla.action_dim
+
+    def act(images, obs, texts, keys):
+        img = np.stack([np.stack([im[c] for c in cams]) for im in images])
+        noise = torch.stack([torch.randn(horizon, adim, generator=torch.Generator().manual_seed(noise_seed(seed, k)))
+                             for k in keys])
+        truth = torch.as_tensor(np.stack([o["objects"] for o in obs]), dtype=torch.float32)
+        own = torch.as_tensor(np.broadcast_to(owners, truth.shape).copy())
+        with torch.inference_mode():
+            tokens = pol.encode(img, list(texts))
+            state = torch.as_tensor(np.stack([o["state"] for o in obs]), dtype=torch.float32)
+            # an instance attribute shadows the method for this call only (VLA.predict calls
+            # self.decoder_state(tokens, state)); removed again whatever happens
+            vla.decoder_state = functools.partial(type(vla).decoder_state, vla, truth=truth, owners=own)
+            try:
+                chunks = pol.predict(tokens, state, noise=noise)
+            finally:
+                del vla.decoder_state
+        return list(chunks[:, :execute].numpy())
+
+    return act
+
+
+def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, feed: str = "head"):
+    """Closed-loop rollouts recording the readout at every re-plan -> (results, calls); with
+    feed "truth" the decoder reads the task's true objects (`truth_fed_policy`)."""
     import torch
 
     from rsclviz.evaluate import checkpoint_policy, eval_episodes
@@ -96,7 +148,8 @@ def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int):
     pol = load_policy(checkpoint)
     if pol.vla.readout is None:
         raise RsclvizError(f"{checkpoint}: not a perceived_objects model (no object readout)")
-    act = checkpoint_policy(checkpoint, execute=16, seed=seed)
+    act = (truth_fed_policy(pol, owners_mask(task), seed) if feed == "truth"
+           else checkpoint_policy(checkpoint, execute=16, seed=seed))
     cams = list(pol.backbone.cameras)
     calls: list[dict] = []
     index = {s.seed: s.index for s in eval_episodes(task, episodes, (0, 1, 2, 3), seed)}
@@ -125,10 +178,12 @@ def main() -> None:
     ap.add_argument("--task", required=True, choices=("reach", "open_door", "pick_place"))
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed (as `rsclviz evaluate --seed`)")
-    ap.add_argument("--name", default=None, help="output file stem (default closed_loop_perception_TASK)")
+    ap.add_argument("--feed", default="head", choices=("head", "truth"),
+                    help="what the decoder reads for the task's objects: the head's estimates, or the simulator's truth")
+    ap.add_argument("--name", default=None, help="output file stem (default closed_loop_perception_TASK[_truth])")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    results, calls = run_episodes(args.checkpoint, args.task, args.episodes, args.seed)
+    results, calls = run_episodes(args.checkpoint, args.task, args.episodes, args.seed, args.feed)
     success = {r["index"]: bool(r["success"]) for r in results}
     slices = task_slices(args.task)
     tab = calls_table(calls, slices)
@@ -137,14 +192,15 @@ def main() -> None:
     rows = [r for name in slices for r in summary_rows(tab, success, name)]
     dist = [r for name in slices for r in distance_rows(tab, name)]
     n_ok = sum(success.values())
-    stem = args.name or f"closed_loop_perception_{args.task}"
+    stem = args.name or f"closed_loop_perception_{args.task}" + ("_truth" if args.feed == "truth" else "")
     notes = [f"checkpoint {args.checkpoint}, task {args.task}, {len(results)} evaluation episodes of seed "
-             f"{args.seed}, {n_ok} successes; medians over episodes; errors in cm (place target x-y)",
+             f"{args.seed}, decoder fed the {'simulator' if args.feed == 'truth' else 'head'}'s objects, "
+             f"{n_ok} successes; medians over episodes; errors in cm (place target x-y)",
              "error by true TCP-object distance (cm), over all re-plans: "
              + "; ".join(f"{r[0]} {r[1]}: n {r[2]}, RMSE {r[3]}, median {r[4]}" for r in dist)]
     write_markdown(args.out / f"{stem}.md", f"Closed-loop head error, {args.task}", head, rows, notes)
     write_json(args.out / f"{stem}.json", {
-        "checkpoint": str(args.checkpoint), "task": args.task, "seed": args.seed,
+        "checkpoint": str(args.checkpoint), "task": args.task, "seed": args.seed, "feed": args.feed,
         "success": {str(k): v for k, v in success.items()},
         "calls": {k: v.tolist() for k, v in tab.items()},
         "perceived": [c["perceived"].tolist() for c in calls], "true": [c["true"].tolist() for c in calls]})

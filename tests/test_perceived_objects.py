@@ -231,3 +231,51 @@ def test_truth_training_needs_perceived_objects():
         TrainConfig.for_size("tiny", perceived_training="truth")
     with pytest.raises(RsclvizError, match="perceived_training"):
         TrainConfig.for_size("tiny", perceived_objects=True, perceived_training="oracle")
+
+
+def test_the_truth_fed_rollout_policy_reads_the_simulators_objects_and_nothing_else(generated, tmp_path):
+    """analyses/closed_loop_perception.py --feed truth: handed the head's own estimates as the
+    observation's objects it reproduces the evaluator's chunks exactly (same noise, keys and
+    executed actions); handed the truth it does not read the head for the owned coordinates (a
+    changed head moves the evaluator's chunks, not its); the model is left as it was."""
+    import sys
+    from pathlib import Path
+
+    from rsclviz.evaluate import checkpoint_policy
+    from rsclviz.policy import load_policy
+    from rsclviz.sim.env import TaskEnv
+    from rsclviz.train.trainer import train
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "analyses"))
+    from closed_loop_perception import owners_mask, truth_fed_policy
+
+    data, gbb, _ = generated
+    train(data, gbb, tmp_path / "run", TrainConfig.for_size("tiny", steps=2, batch_size=8, perceived_objects=True,
+                                                            rscl=False, ckpt_every=2), progress=False)
+    pol = load_policy(tmp_path / "run")
+    assert owners_mask("reach").sum() == 3 and owners_mask("pick_place").sum() == 5
+    env = TaskEnv("reach", 0, 0, 5, image_size=16)
+    obs = env.reset()
+    img, instr = env.render(), env.instruction
+    env.close()
+    tokens = pol.encode(np.stack([img[c] for c in pol.backbone.cameras])[None], [instr])
+    with torch.no_grad():
+        said = pol.vla.readout(tokens, torch.as_tensor(obs["state"], dtype=torch.float32)[None])[0].numpy()
+    assert not np.allclose(said[:3], obs["objects"][:3], atol=1e-3)     # the tiny head is off
+    key = [(5, 2)]
+    evaluator = checkpoint_policy(tmp_path / "run", execute=8, seed=3)
+    fed = truth_fed_policy(pol, owners_mask("reach"), seed=3, execute=8)
+    as_head = dict(obs, objects=said.astype(np.float64))
+    np.testing.assert_allclose(fed([img], [as_head], [instr], key)[0], evaluator([img], [obs], [instr], key)[0],
+                               rtol=1e-5, atol=1e-6)
+    assert "decoder_state" not in vars(pol.vla)
+    truth = fed([img], [obs], [instr], key)[0]
+    assert truth.shape == (8, 7) and not np.allclose(truth, evaluator([img], [obs], [instr], key)[0], atol=1e-4)
+    # a different head: the chunks fed the truth for every coordinate stay, those fed none move
+    everything = np.ones_like(owners_mask("reach"))
+    fed_all, fed_none = (truth_fed_policy(pol, m, seed=3, execute=8) for m in (everything, ~everything))
+    before_all, before_none = fed_all([img], [obs], [instr], key)[0], fed_none([img], [obs], [instr], key)[0]
+    with torch.no_grad():
+        pol.vla.readout.mean.add_(0.05)
+    np.testing.assert_allclose(fed_all([img], [obs], [instr], key)[0], before_all, rtol=1e-6, atol=1e-6)
+    assert not np.allclose(fed_none([img], [obs], [instr], key)[0], before_none, atol=1e-4)
