@@ -93,47 +93,36 @@ def distance_rows(tab: dict[str, np.ndarray], name: str) -> list[list[str]]:
 
 def owners_mask(task: str) -> np.ndarray:
     """bool [L]: the label coordinates of `task`'s own objects."""
-    from rsclviz.sim.annotated import LABEL_DIM
+    from rsclviz.sim.annotated import label_mask
 
-    m = np.zeros(LABEL_DIM, bool)
-    for sl in task_slices(task).values():
-        m[sl] = True
-    return m
+    return label_mask(task) > 0
 
 
 def truth_fed_policy(pol, owners: np.ndarray, seed: int, execute: int = 16):
     """A BatchPolicy running the loaded perceived-objects policy `pol` as
-    `rsclviz.evaluate.checkpoint_policy` does (same noise per re-plan key, first `execute`
-    actions), except that the decoder reads the observation's true `objects` (objects - TCP, the
-    readout's coding) where `owners` [L] is True, and the head's estimates elsewhere."""
+    `rsclviz.evaluate.checkpoint_policy` does, except that the decoder reads the observation's
+    true `objects` (objects - TCP, the readout's coding) where `owners` [L] is True, and the
+    head's estimates elsewhere."""
     import functools
 
     import torch
 
-    from rsclviz.evaluate import noise_seed
+    from rsclviz.evaluate import loaded_policy
 
-    cams, vla = list(pol.backbone.cameras), pol.vla
-    horizon, adim = pol.config.horizon, vla.action_dim
+    act, vla = loaded_policy(pol, execute, seed), pol.vla
 
-    def act(images, obs, texts, keys):
-        img = np.stack([np.stack([im[c] for c in cams]) for im in images])
-        noise = torch.stack([torch.randn(horizon, adim, generator=torch.Generator().manual_seed(noise_seed(seed, k)))
-                             for k in keys])
+    def fed(images, obs, texts, keys):
         truth = torch.as_tensor(np.stack([o["objects"] for o in obs]), dtype=torch.float32)
         own = torch.as_tensor(np.broadcast_to(owners, truth.shape).copy())
-        with torch.inference_mode():
-            tokens = pol.encode(img, list(texts))
-            state = torch.as_tensor(np.stack([o["state"] for o in obs]), dtype=torch.float32)
-            # an instance attribute shadows the method for this call only (VLA.predict calls
-            # self.decoder_state(tokens, state)); removed again whatever happens
-            vla.decoder_state = functools.partial(type(vla).decoder_state, vla, truth=truth, owners=own)
-            try:
-                chunks = pol.predict(tokens, state, noise=noise)
-            finally:
-                del vla.decoder_state
-        return list(chunks[:, :execute].numpy())
+        # an instance attribute shadows the method for this call only (VLA.predict calls
+        # self.decoder_state(tokens, state)); removed again whatever happens
+        vla.decoder_state = functools.partial(type(vla).decoder_state, vla, truth=truth, owners=own)
+        try:
+            return act(images, obs, texts, keys)
+        finally:
+            del vla.decoder_state
 
-    return act
+    return fed
 
 
 def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, feed: str = "head"):
@@ -141,15 +130,14 @@ def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, feed: st
     feed "truth" the decoder reads the task's true objects (`truth_fed_policy`)."""
     import torch
 
-    from rsclviz.evaluate import checkpoint_policy, eval_episodes
+    from rsclviz.evaluate import eval_episodes, loaded_policy
     from rsclviz.errors import RsclvizError
     from rsclviz.policy import load_policy
 
     pol = load_policy(checkpoint)
     if pol.vla.readout is None:
         raise RsclvizError(f"{checkpoint}: not a perceived_objects model (no object readout)")
-    act = (truth_fed_policy(pol, owners_mask(task), seed) if feed == "truth"
-           else checkpoint_policy(checkpoint, execute=16, seed=seed))
+    act = truth_fed_policy(pol, owners_mask(task), seed) if feed == "truth" else loaded_policy(pol, 16, seed)
     cams = list(pol.backbone.cameras)
     calls: list[dict] = []
     index = {s.seed: s.index for s in eval_episodes(task, episodes, (0, 1, 2, 3), seed)}

@@ -218,7 +218,11 @@ def noise_seed(seed: int, key: tuple[int, int]) -> int:
 def checkpoint_policy(run: str | os.PathLike, execute: int = 16, seed: int = 0) -> BatchPolicy:
     """A `BatchPolicy` from a trained rsclviz checkpoint: one batched forward pass per call,
     noise from each request's key, the first `execute` actions of each chunk."""
-    pol = load_policy(run)
+    return loaded_policy(load_policy(run), execute, seed)
+
+
+def loaded_policy(pol: Any, execute: int = 16, seed: int = 0) -> BatchPolicy:
+    """`checkpoint_policy` of an already loaded `rsclviz.policy.Policy`."""
     cams = list(pol.backbone.cameras)
     horizon, adim = pol.config.horizon, pol.vla.action_dim
     parts = ("state", "objects") if pol.config.oracle_objects else ("state",)   # see TrainConfig.oracle_objects
