@@ -103,20 +103,20 @@ def truth_fed_policy(pol, owners: np.ndarray, seed: int, execute: int = 16):
     `rsclviz.evaluate.checkpoint_policy` does, except that the decoder reads the observation's
     true `objects` (objects - TCP, the readout's coding) where `owners` [L] is True, and the
     head's estimates elsewhere."""
-    import functools
-
     import torch
 
     from rsclviz.evaluate import loaded_policy
 
     act, vla = loaded_policy(pol, execute, seed), pol.vla
+    method = type(vla).decoder_state
 
     def fed(images, obs, texts, keys):
         truth = torch.as_tensor(np.stack([o["objects"] for o in obs]), dtype=torch.float32)
         own = torch.as_tensor(np.broadcast_to(owners, truth.shape).copy())
         # an instance attribute shadows the method for this call only (VLA.predict calls
-        # self.decoder_state(tokens, state)); removed again whatever happens
-        vla.decoder_state = functools.partial(type(vla).decoder_state, vla, truth=truth, owners=own)
+        # self.decoder_state(tokens, state, owners=...): the task's owners, the same as `own`
+        # for a perceived_own_task model); removed again whatever happens
+        vla.decoder_state = lambda tokens, state, truth_=None, owners=None: method(vla, tokens, state, truth, own)
         try:
             return act(images, obs, texts, keys)
         finally:

@@ -93,7 +93,7 @@ def policy_chunks(pol, ds, ep_ids: np.ndarray, frames: np.ndarray, states: np.nd
             tok = pol.encode(torch.from_numpy(imgs), [e.task] * len(sel))
             st = torch.from_numpy(states[sel])
             for s in range(samples):
-                out[s, sel] = pol.predict(tok, st, seed=s)[:, :steps].numpy()
+                out[s, sel] = pol.predict(tok, st, seed=s, instructions=[e.task] * len(sel))[:, :steps].numpy()
     return out
 
 

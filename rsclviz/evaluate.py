@@ -238,7 +238,7 @@ def loaded_policy(pol: Any, execute: int = 16, seed: int = 0) -> BatchPolicy:
             tokens = pol.encode(img, list(texts))
             state = torch.as_tensor(np.stack([np.concatenate([o[k] for k in parts]) for o in obs]),
                                     dtype=torch.float32)
-            chunks = pol.predict(tokens, state, noise=noise)
+            chunks = pol.predict(tokens, state, noise=noise, instructions=list(texts))
         return list(chunks[:, :execute].numpy())
 
     return act

@@ -5,6 +5,7 @@ backbone and config, in eval mode (the files are `rsclviz.train.checkpoint`'s).
     tokens = policy.encode(images, instructions)      # frozen backbone: uint8 views -> tokens
     e = policy.embed(tokens)                          # {"h": adapter output, "w": summary, "z": projector}
     actions = policy.predict(tokens, state, seed=0)   # raw-unit action chunks
+    # (a perceived_own_task model also needs instructions=, the texts the tokens were encoded with)
 """
 
 from __future__ import annotations
@@ -44,12 +45,22 @@ class Policy:
 
     @torch.no_grad()
     def predict(self, tokens: torch.Tensor, state: torch.Tensor, seed: int = 0,
-                noise: torch.Tensor | None = None) -> torch.Tensor:
+                noise: torch.Tensor | None = None, instructions=None) -> torch.Tensor:
         """Raw-unit action chunks [B, H, A] from tokens and raw states [B, S] (4 Euler steps),
-        starting from `noise` [B, H, A] (default: drawn from `seed`)."""
-        if noise is not None:
-            return self.vla.predict(tokens, state, noise=noise)
-        return self.vla.predict(tokens, state, torch.Generator().manual_seed(seed))
+        starting from `noise` [B, H, A] (default: drawn from `seed`). `instructions` (B texts,
+        those the tokens were encoded with) are needed by a `perceived_own_task` model: the decoder
+        reads the objects of the task each names."""
+        owners = None
+        if self.config.perceived_own_task:
+            if instructions is None:
+                raise RsclvizError("this model reads only the objects of the instruction's task "
+                                   "(perceived_own_task): pass predict(..., instructions=...)")
+            if len(instructions) != tokens.shape[0]:
+                raise RsclvizError(f"{len(instructions)} instructions for {tokens.shape[0]} samples")
+            from rsclviz.sim.annotated import instruction_owners   # lazy: rsclviz.sim loads mujoco
+            owners = torch.from_numpy(instruction_owners(list(instructions)))
+        gen = None if noise is not None else torch.Generator().manual_seed(seed)
+        return self.vla.predict(tokens, state, gen, noise=noise, owners=owners)
 
 
 def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = None) -> Policy:

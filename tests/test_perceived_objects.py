@@ -120,8 +120,8 @@ def test_a_perceived_model_trains_with_rscl_reloads_and_evaluates(generated, tmp
                                s["vla"].predict(tokens, torch.from_numpy(state), noise=noise))
     # the evaluation hands the model the proprioceptive state only (the objects come from the frames)
     seen, predict = [], Policy.predict
-    monkeypatch.setattr(Policy, "predict", lambda self, tokens, state, seed=0, noise=None:
-                        seen.append(state.clone()) or predict(self, tokens, state, seed, noise))
+    monkeypatch.setattr(Policy, "predict", lambda self, tokens, state, seed=0, noise=None, **kw:
+                        seen.append(state.clone()) or predict(self, tokens, state, seed, noise, **kw))
     env = TaskEnv("reach", 0, 0, 5, image_size=16)
     obs = env.reset()
     chunks = checkpoint_policy(tmp_path / "run")([env.render()], [obs], [env.instruction], [(5, 0)])
@@ -279,3 +279,108 @@ def test_the_truth_fed_rollout_policy_reads_the_simulators_objects_and_nothing_e
         pol.vla.readout.mean.add_(0.05)
     np.testing.assert_allclose(fed_all([img], [obs], [instr], key)[0], before_all, rtol=1e-6, atol=1e-6)
     assert not np.allclose(fed_none([img], [obs], [instr], key)[0], before_none, atol=1e-4)
+
+
+def test_own_task_training_reads_only_each_frames_own_objects(generated, tmp_path, monkeypatch):
+    """perceived_own_task: in training (head estimates) the decoder reads each frame's own task's
+    coordinates as the head gives them and 0 (mid-range) for the other tasks'; the owners are the
+    frames' episode tasks (`label_mask`), computed here independently of the trainer."""
+    from rsclviz.datasets.reader import open_dataset
+    from rsclviz.model.vla import VLA
+    from rsclviz.sim.annotated import label_mask
+    from rsclviz.train.data import global_rows
+    from rsclviz.train.trainer import train
+
+    data, gbb, _ = generated
+    ds = open_dataset(data)
+    own = [label_mask(ds.episode_meta(i)["task_name"]) > 0 for i in ds.episode_indices
+           for _ in range(ds.episode_length(i))]
+    seen, decoder_state = [], VLA.decoder_state
+    monkeypatch.setattr(VLA, "decoder_state", lambda self, tokens, state, truth=None, owners=None:
+                        seen.append((self, tokens, state, truth, owners))
+                        or decoder_state(self, tokens, state, truth, owners))
+    cfg = TrainConfig.for_size("tiny", steps=2, batch_size=8, perceived_objects=True, perceived_own_task=True,
+                               rscl=False, ckpt_every=2)
+    train(data, gbb, tmp_path / "run", cfg, progress=False)
+    monkeypatch.undo()
+    assert len(seen) == 2
+    for step, (vla, tokens, state, truth, owners) in enumerate(seen, 1):
+        want = np.stack([own[r] for r in global_rows(step, 8, len(own), cfg.seed)])
+        assert truth is None and state.shape == (8, 10)
+        np.testing.assert_array_equal(owners.numpy(), want)
+        with torch.no_grad():
+            got = decoder_state(vla, tokens, state, owners=owners)[:, 10:]
+            est = vla.object_norm(vla.readout(tokens, state))
+        torch.testing.assert_close(got[torch.from_numpy(want)], est[torch.from_numpy(want)])
+        assert (got[torch.from_numpy(~want)] == 0).all() and (est[torch.from_numpy(~want)] != 0).any()
+
+
+def test_an_own_task_policy_needs_the_instruction_and_ignores_the_other_tasks_objects(generated, tmp_path):
+    """At prediction the instruction names the task: the chunks do not move when the head's
+    estimates of the other tasks' objects do, and move with its own; without instructions, or
+    with an instruction of no generated task, predict refuses in one line; the evaluator and the
+    truth feed pass the instructions through."""
+    import sys
+    from pathlib import Path
+
+    from rsclviz.evaluate import checkpoint_policy, evaluate
+    from rsclviz.policy import load_policy
+    from rsclviz.sim.annotated import instruction_owners, label_mask
+    from rsclviz.sim.env import TaskEnv
+    from rsclviz.sim.tasks import TASKS
+    from rsclviz.train.trainer import train
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "analyses"))
+    from closed_loop_perception import owners_mask, truth_fed_policy
+
+    for name, task in TASKS.items():
+        np.testing.assert_array_equal(instruction_owners([task.instruction])[0], label_mask(name) > 0)
+    data, gbb, _ = generated
+    train(data, gbb, tmp_path / "run", TrainConfig.for_size("tiny", steps=2, batch_size=8, perceived_objects=True,
+                                                            perceived_own_task=True, ckpt_every=2), progress=False)
+    pol = load_policy(tmp_path / "run")
+    assert pol.config.perceived_own_task
+    _, imgs, state, task = _frames(data, 2)
+    tokens, st = pol.encode(imgs, [task] * 2), torch.from_numpy(state)
+    noise = torch.randn(2, pol.config.horizon, 7, generator=torch.Generator().manual_seed(1))
+    with pytest.raises(RsclvizError, match="pass predict\\(..., instructions=...\\)"):
+        pol.predict(tokens, st, noise=noise)
+    with pytest.raises(RsclvizError, match="names none of the generated tasks"):
+        pol.predict(tokens, st, noise=noise, instructions=["dance"] * 2)
+    with pytest.raises(RsclvizError, match="1 instructions for 2 samples"):
+        pol.predict(tokens, st, noise=noise, instructions=[task])
+    reach = TASKS["reach"].instruction
+    before = pol.predict(tokens, st, noise=noise, instructions=[reach] * 2)
+    mean = pol.vla.readout.mean
+    keep = mean.clone()
+    with torch.no_grad():
+        mean.add_(torch.from_numpy(~(label_mask("reach") > 0)).float() * 0.05)   # others' objects only
+    torch.testing.assert_close(pol.predict(tokens, st, noise=noise, instructions=[reach] * 2), before)
+    with torch.no_grad():
+        mean.copy_(keep + torch.from_numpy(label_mask("reach")) * 0.05)          # reach's own
+    assert not torch.allclose(pol.predict(tokens, st, noise=noise, instructions=[reach] * 2), before, atol=1e-4)
+    with torch.no_grad():
+        mean.copy_(keep)
+    # the evaluator hands the policy the episode's instruction; the truth feed fed the head's own
+    # estimates reproduces it
+    env = TaskEnv("reach", 0, 0, 5, image_size=16)
+    obs = env.reset()
+    img, instr = env.render(), env.instruction
+    env.close()
+    tok = pol.encode(np.stack([img[c] for c in pol.backbone.cameras])[None], [instr])
+    with torch.no_grad():
+        said = pol.vla.readout(tok, torch.as_tensor(obs["state"], dtype=torch.float32)[None])[0].numpy()
+    key = [(5, 1)]
+    evaluator = checkpoint_policy(tmp_path / "run", execute=8, seed=2)([img], [obs], [instr], key)[0]
+    fed = truth_fed_policy(pol, owners_mask("reach"), seed=2, execute=8)
+    np.testing.assert_allclose(fed([img], [dict(obs, objects=said.astype(np.float64))], [instr], key)[0],
+                               evaluator, rtol=1e-5, atol=1e-6)
+    r = evaluate(tmp_path / "run", "reach", episodes=1, workers=1, progress=False, image_size=16)
+    assert r["episodes"] == 1 and r["per_episode"][0]["length"] > 0
+
+
+def test_own_task_needs_perceived_objects():
+    with pytest.raises(RsclvizError, match="perceived_own_task .* needs perceived_objects = true"):
+        TrainConfig.for_size("tiny", perceived_own_task=True)
+    with pytest.raises(RsclvizError, match="perceived_own_task must be true or false"):
+        TrainConfig.for_size("tiny", perceived_objects=True, perceived_own_task="yes")

@@ -88,6 +88,14 @@ class TrainConfig:
     #                                   (oracle with noise, issue 11): a decoder trained on noisy
     #                                   positions relies on them less, costing more than the same
     #                                   noise at the decision only
+    perceived_own_task: bool = False  # with perceived_objects: the decoder reads only the
+    #                                   coordinates of the objects of the task each sample's
+    #                                   instruction names (its episode's task in training), the
+    #                                   others held at 0, mid-range; the head's estimates of
+    #                                   objects absent from the scene are made up frame by frame
+    #                                   (it is trained on present ones only; measured in
+    #                                   analyses/results/perceived_objects_paper.md). Prediction
+    #                                   needs the instructions (`Policy.predict(..., instructions=)`)
     # -- RS-CL -------------------------------------------------------------------------------
     rscl: bool = True
     tau: float = 0.2
@@ -182,6 +190,9 @@ class TrainConfig:
         if self.perceived_training != "head" and not self.perceived_objects:
             bad(f"perceived_training = {self.perceived_training!r} sets what the perceived objects' "
                 "input holds in training and needs perceived_objects = true")
+        check_bool("perceived_own_task", self.perceived_own_task, w)
+        if self.perceived_own_task and not self.perceived_objects:
+            bad("perceived_own_task masks the perceived objects' input and needs perceived_objects = true")
         if self.oracle_noise > 0 and not self.oracle_objects:
             bad("oracle_noise perturbs the oracle's object positions and needs oracle_objects = true")
         for name, hi in LIMITS.items():

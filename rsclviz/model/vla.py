@@ -11,7 +11,8 @@ whose statistics are saved in the state dict); `predict` returns un-normalised a
 With a `readout` (`TrainConfig.perceived_objects`) the decoder's state token also reads the
 backbone's own object estimates relative to the TCP (`rsclviz.model.readout`), normalised by
 `object_norm`: `decoder_state(tokens, state)` is what the DiT sees; callers pass the raw
-proprioceptive state as always.
+proprioceptive state as always (and, with `perceived_own_task`, which coordinates belong to each
+sample's task: `owners`).
 The frozen backbone is not a submodule: its tokens come from `Backbone.encode` or the feature
 cache (`rsclviz.train.cache`), so `vla.state_dict()` holds exactly the trained parts.
 """
@@ -56,16 +57,26 @@ class VLA(nn.Module):
     def decoder_state(self, tokens: torch.Tensor, state: torch.Tensor,
                       truth: torch.Tensor | None = None, owners: torch.Tensor | None = None) -> torch.Tensor:
         """Raw states [B, S] (and the tokens [B, N, d] a readout reads) -> the normalised state
-        the decoder reads [B, S (+ O)]. With `truth` [B, O] (objects - TCP, as the readout's) and
-        `owners` bool [B, O], the readout's estimates are replaced by `truth` where `owners` is
-        True (training with perceived_training = "truth")."""
+        the decoder reads [B, S (+ O)]. `owners` bool [B, O]: the coordinates of each sample's own
+        task objects. With `truth` [B, O] (objects - TCP, as the readout's), the readout's
+        estimates are replaced by `truth` where `owners` is True (training with
+        perceived_training = "truth"); with `cfg.perceived_own_task` the coordinates where it is
+        False are held at 0 (the middle of their normalised range), and `owners` is required."""
         state_n = self.state_norm(state)
         if self.readout is None:
             return state_n
+        if owners is None and truth is not None:
+            raise RsclvizError("decoder_state: truth needs owners (which coordinates it replaces)")
+        if owners is None and self.cfg.perceived_own_task:
+            raise RsclvizError("perceived_own_task: the decoder reads only the objects of each sample's task "
+                               "and needs to know it (owners; Policy.predict(..., instructions=...))")
         obj = self.readout(tokens, state)
         if truth is not None:
             obj = torch.where(owners, truth, obj)
-        return torch.cat([state_n, self.object_norm(obj)], dim=1)
+        obj_n = self.object_norm(obj)
+        if self.cfg.perceived_own_task:
+            obj_n = torch.where(owners, obj_n, torch.zeros_like(obj_n))
+        return torch.cat([state_n, obj_n], dim=1)
 
     # -- representations ------------------------------------------------------------------------
     def embed(self, tokens: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -89,11 +100,12 @@ class VLA(nn.Module):
     @torch.no_grad()
     def predict(self, tokens: torch.Tensor, state: torch.Tensor,
                 generator: torch.Generator | None = None, normalized: bool = False,
-                noise: torch.Tensor | None = None) -> torch.Tensor:
+                noise: torch.Tensor | None = None, owners: torch.Tensor | None = None) -> torch.Tensor:
         """Action chunk [B, H, A] (raw units unless `normalized`) from tokens and raw states [B, S],
-        integrated from `noise` [B, H, A] (default: standard normal from `generator`)."""
+        integrated from `noise` [B, H, A] (default: standard normal from `generator`); `owners`
+        bool [B, O] as in `decoder_state` (required with `cfg.perceived_own_task`)."""
         h, _ = self.adapter(tokens)
-        state_n = self.decoder_state(tokens, state)
+        state_n = self.decoder_state(tokens, state, owners=owners)
         if noise is None:
             noise = torch.randn(tokens.shape[0], self.cfg.horizon, self.action_dim, generator=generator)
         elif noise.shape != (tokens.shape[0], self.cfg.horizon, self.action_dim):

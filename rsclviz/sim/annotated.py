@@ -69,6 +69,21 @@ def label_mask(task: str) -> np.ndarray:
     return m
 
 
+def instruction_owners(instructions: Sequence[str]) -> np.ndarray:
+    """bool [B, LABEL_DIM]: the label coordinates of the objects of the task each instruction
+    names (a generated task's instruction, exactly: `rsclviz.sim.tasks`); RsclvizError for any
+    other text, as the decoder would otherwise read a made-up mask."""
+    tasks = {get_task(t).instruction: t for t in TASKS}
+    out = np.zeros((len(instructions), LABEL_DIM), bool)
+    for j, text in enumerate(instructions):
+        if text not in tasks:
+            names = "; ".join(repr(k) for k in tasks)
+            raise RsclvizError(f"perceived_own_task: the instruction {str(text)[:80]!r} names none of the "
+                               f"generated tasks ({names})")
+        out[j] = label_mask(tasks[text]) > 0
+    return out
+
+
 def object_labels(task: str, layout: dict[str, Any], env_state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Labels float32 [T, LABEL_DIM] and mask [LABEL_DIM] of a trajectory's frames, from its layout
     and `observation.environment_state` [T, 8] (door angle, cube position, cube quaternion)."""

@@ -250,9 +250,10 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
 
 
 def _with_owners(ds, tdata: TrainData, cfg: TrainConfig) -> TrainData:
-    """With perceived_training = "truth", the training data's `owners` (`object_owners`): which
-    of each frame's object coordinates the decoder reads at their true positions."""
-    if cfg.perceived_objects and cfg.perceived_training == "truth":
+    """With perceived_training = "truth" or perceived_own_task, the training data's `owners`
+    (`object_owners`): each frame's own task's object coordinates, which the decoder reads at
+    their true positions (truth) and the only ones it reads (own task)."""
+    if cfg.perceived_objects and (cfg.perceived_training == "truth" or cfg.perceived_own_task):
         tdata.owners = object_owners(ds, tdata)
     return tdata
 
@@ -432,11 +433,11 @@ def _step(step: int, model: nn.Module, vla: VLA, opt, tdata: TrainData, cfg: Tra
     noise = torch.randn(cfg.batch_size, cfg.horizon, vla.action_dim, generator=g_noise)[lo:lo + local_b]
     if cfg.oracle_noise > 0:
         b["state"] = oracle_noisy(b["state"], cfg.oracle_noise, cfg.seed, step, cfg.batch_size, lo)
-    if "owners" in b:   # perceived_training = "truth": the states carry the true positions
+    if cfg.perceived_objects and cfg.perceived_training == "truth":   # the states carry the true positions
         state_n = vla.decoder_state(b["tokens"], b["state"][:, :vla.state_dim],
                                     b["state"][:, vla.state_dim:], b["owners"])
-    else:
-        state_n = vla.decoder_state(b["tokens"], b["state"])
+    else:   # owners with perceived_own_task (None otherwise)
+        state_n = vla.decoder_state(b["tokens"], b["state"], owners=b.get("owners"))
     actions_n = vla.action_norm(b["actions"])
     aug = None
     if cfg.rscl:
