@@ -116,7 +116,7 @@ def truth_fed_policy(pol, owners: np.ndarray, seed: int, execute: int = 16):
         # an instance attribute shadows the method for this call only (VLA.predict calls
         # self.decoder_state(tokens, state, owners=...): the task's owners, the same as `own`
         # for a perceived_own_task model); removed again whatever happens
-        vla.decoder_state = lambda tokens, state, truth_=None, owners=None: method(vla, tokens, state, truth, own)
+        vla.decoder_state = lambda tokens, state, *_, **__: method(vla, tokens, state, truth, own)
         try:
             return act(images, obs, texts, keys)
         finally:
