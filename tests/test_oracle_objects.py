@@ -99,8 +99,8 @@ def test_an_oracle_model_trains_and_evaluates_and_a_foreign_dataset_is_refused(g
     assert r["episodes"] == 1 and r["per_episode"][0]["length"] > 0
     # what the evaluation's policy hands the decoder: the state, then the environment's objects
     seen, predict = [], Policy.predict
-    monkeypatch.setattr(Policy, "predict", lambda self, tokens, state, seed=0, noise=None:
-                        seen.append(state.clone()) or predict(self, tokens, state, seed, noise))
+    monkeypatch.setattr(Policy, "predict", lambda self, tokens, state, seed=0, noise=None, **kw:
+                        seen.append(state.clone()) or predict(self, tokens, state, seed, noise, **kw))
     env = TaskEnv("pick_place", 0, 0, 5, image_size=16)
     obs = env.reset()
     chunks = checkpoint_policy(tmp_path / "run")([env.render()], [obs], [env.instruction], [(5, 0)])
