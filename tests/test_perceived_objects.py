@@ -233,6 +233,21 @@ def test_truth_training_needs_perceived_objects():
         TrainConfig.for_size("tiny", perceived_objects=True, perceived_training="oracle")
 
 
+def _reach_start(pol):
+    """A reach episode's first observation, its rendered views and instruction, and the policy's
+    head's estimate of the objects relative to the TCP there [LABEL_DIM]."""
+    from rsclviz.sim.env import TaskEnv
+
+    env = TaskEnv("reach", 0, 0, 5, image_size=16)
+    obs = env.reset()
+    img, instr = env.render(), env.instruction
+    env.close()
+    tokens = pol.encode(np.stack([img[c] for c in pol.backbone.cameras])[None], [instr])
+    with torch.no_grad():
+        said = pol.vla.readout(tokens, torch.as_tensor(obs["state"], dtype=torch.float32)[None])[0].numpy()
+    return obs, img, instr, said
+
+
 def test_the_truth_fed_rollout_policy_reads_the_simulators_objects_and_nothing_else(generated, tmp_path):
     """analyses/closed_loop_perception.py --feed truth: handed the head's own estimates as the
     observation's objects it reproduces the evaluator's chunks exactly (same noise, keys and
@@ -243,7 +258,6 @@ def test_the_truth_fed_rollout_policy_reads_the_simulators_objects_and_nothing_e
 
     from rsclviz.evaluate import checkpoint_policy
     from rsclviz.policy import load_policy
-    from rsclviz.sim.env import TaskEnv
     from rsclviz.train.trainer import train
 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "analyses"))
@@ -254,13 +268,7 @@ def test_the_truth_fed_rollout_policy_reads_the_simulators_objects_and_nothing_e
                                                             rscl=False, ckpt_every=2), progress=False)
     pol = load_policy(tmp_path / "run")
     assert owners_mask("reach").sum() == 3 and owners_mask("pick_place").sum() == 5
-    env = TaskEnv("reach", 0, 0, 5, image_size=16)
-    obs = env.reset()
-    img, instr = env.render(), env.instruction
-    env.close()
-    tokens = pol.encode(np.stack([img[c] for c in pol.backbone.cameras])[None], [instr])
-    with torch.no_grad():
-        said = pol.vla.readout(tokens, torch.as_tensor(obs["state"], dtype=torch.float32)[None])[0].numpy()
+    obs, img, instr, said = _reach_start(pol)
     assert not np.allclose(said[:3], obs["objects"][:3], atol=1e-3)     # the tiny head is off
     key = [(5, 2)]
     evaluator = checkpoint_policy(tmp_path / "run", execute=8, seed=3)
@@ -326,7 +334,6 @@ def test_an_own_task_policy_needs_the_instruction_and_ignores_the_other_tasks_ob
     from rsclviz.evaluate import checkpoint_policy, evaluate
     from rsclviz.policy import load_policy
     from rsclviz.sim.annotated import instruction_owners, label_mask
-    from rsclviz.sim.env import TaskEnv
     from rsclviz.sim.tasks import TASKS
     from rsclviz.train.trainer import train
 
@@ -363,13 +370,7 @@ def test_an_own_task_policy_needs_the_instruction_and_ignores_the_other_tasks_ob
         mean.copy_(keep)
     # the evaluator hands the policy the episode's instruction; the truth feed fed the head's own
     # estimates reproduces it
-    env = TaskEnv("reach", 0, 0, 5, image_size=16)
-    obs = env.reset()
-    img, instr = env.render(), env.instruction
-    env.close()
-    tok = pol.encode(np.stack([img[c] for c in pol.backbone.cameras])[None], [instr])
-    with torch.no_grad():
-        said = pol.vla.readout(tok, torch.as_tensor(obs["state"], dtype=torch.float32)[None])[0].numpy()
+    obs, img, instr, said = _reach_start(pol)
     key = [(5, 1)]
     evaluator = checkpoint_policy(tmp_path / "run", execute=8, seed=2)([img], [obs], [instr], key)[0]
     fed = truth_fed_policy(pol, owners_mask("reach"), seed=2, execute=8)
