@@ -340,12 +340,18 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     run_dir = Path(run)
     weights = run_dir / "model.safetensors" if run_dir.is_dir() else run_dir
     digest = file_sha256(weights)[:16] if weights.is_file() else None
-    rscl = bool(getattr(policy.config, "rscl", False))
+    cfg = policy.config
     name = f"{run_dir.name}: {layer}" if layer != "adapter" else run_dir.name
+    # the training settings a reader of the bundle needs to tell models apart: the objective and
+    # what the decoder read beside the state (the embeddings do not depend on the latter three,
+    # the model that produced them does)
     return acc.bundle({"name": name, "source": "checkpoint", "checkpoint": os.fspath(run),
-                       "checkpoint_sha256": digest, "layer": layer, "pooling": pool, "rscl": rscl,
-                       "oracle_objects": bool(getattr(policy.config, "oracle_objects", False)),
-                       "perceived_objects": bool(getattr(policy.config, "perceived_objects", False)),
+                       "checkpoint_sha256": digest, "layer": layer, "pooling": pool,
+                       "rscl": bool(cfg.rscl), "rscl_reduction": cfg.rscl_reduction,
+                       "oracle_objects": bool(cfg.oracle_objects),
+                       "perceived_objects": bool(cfg.perceived_objects),
+                       "perceived_own_task": bool(cfg.perceived_own_task),
+                       "perceived_training": cfg.perceived_training,
                        "dataset": os.fspath(dataset.root), "stride": stride})
 
 

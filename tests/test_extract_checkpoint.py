@@ -34,6 +34,8 @@ def test_layers_pools_and_provenance(run):
     assert h.n == 4 * 4 and np.array_equal(h.frame[:4], [0, 5, 10, 15])
     assert h.meta["layer"] == "adapter" and h.meta["pooling"] == "mean"
     assert h.meta["checkpoint_sha256"] and h.meta["dataset"] == str(data)
+    assert (h.meta["rscl"], h.meta["rscl_reduction"], h.meta["perceived_objects"], h.meta["perceived_own_task"],
+            h.meta["perceived_training"]) == (pol.config.rscl, "mean", False, False, "head")
     assert list(np.unique(h.scene)) == ["fam0", "fam1"] and h.task[4] == "open the door"
     # recompute sample 6 (episode 1, frame 10) by hand: encode -> adapter -> mean over tokens
     ep = ds.load_episode(1)

@@ -331,7 +331,9 @@ def test_an_own_task_policy_needs_the_instruction_and_ignores_the_other_tasks_ob
     import sys
     from pathlib import Path
 
+    from rsclviz.datasets.reader import open_dataset
     from rsclviz.evaluate import checkpoint_policy, evaluate
+    from rsclviz.extract import checkpoint_bundle
     from rsclviz.policy import load_policy
     from rsclviz.sim.annotated import instruction_owners, label_mask
     from rsclviz.sim.tasks import TASKS
@@ -347,6 +349,8 @@ def test_an_own_task_policy_needs_the_instruction_and_ignores_the_other_tasks_ob
                                                             perceived_own_task=True, ckpt_every=2), progress=False)
     pol = load_policy(tmp_path / "run")
     assert pol.config.perceived_own_task
+    meta = checkpoint_bundle(tmp_path / "run", open_dataset(data), stride=50).meta   # the bundle says so too
+    assert meta["perceived_objects"] and meta["perceived_own_task"] and meta["perceived_training"] == "head"
     _, imgs, state, task = _frames(data, 2)
     tokens, st = pol.encode(imgs, [task] * 2), torch.from_numpy(state)
     noise = torch.randn(2, pol.config.horizon, 7, generator=torch.Generator().manual_seed(1))
