@@ -93,7 +93,7 @@ def reference_bundle(dataset, kind: str, stride: int = 16, episodes: Iterable[in
             acc.add(i, rows, ep, np.asarray(ep.features[STATE_KEY], dtype=np.float32)[rows])
     name = {"proprio": "ground-truth proprioceptive state",
             "pixels": f"raw pixels ({pixel_size}x{pixel_size} RGB x {len(dataset.cameras)} views)"}[kind]
-    return acc.bundle({"name": name, "source": f"reference:{kind}", "dataset": os.fspath(dataset.root),
+    return acc.bundle({"name": name, "source": f"reference:{kind}", "dataset": os.path.abspath(dataset.root),
                        "stride": stride, "pixel_size": pixel_size if want_images else None})
 
 
@@ -345,14 +345,14 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     # the training settings a reader of the bundle needs to tell models apart: the objective and
     # what the decoder read beside the state (the embeddings do not depend on the latter three,
     # the model that produced them does)
-    return acc.bundle({"name": name, "source": "checkpoint", "checkpoint": os.fspath(run),
+    return acc.bundle({"name": name, "source": "checkpoint", "checkpoint": os.path.abspath(run),
                        "checkpoint_sha256": digest, "layer": layer, "pooling": pool,
                        "rscl": bool(cfg.rscl), "rscl_reduction": cfg.rscl_reduction,
                        "oracle_objects": bool(cfg.oracle_objects),
                        "perceived_objects": bool(cfg.perceived_objects),
                        "perceived_own_task": bool(cfg.perceived_own_task),
                        "perceived_training": cfg.perceived_training,
-                       "dataset": os.fspath(dataset.root), "stride": stride})
+                       "dataset": os.path.abspath(dataset.root), "stride": stride})
 
 
 # frames per forward pass: 4096 keeps a batch of 224 x 224 x 3 views under ~2 GB of uint8

@@ -365,7 +365,7 @@ def lerobot_bundle(path: str | os.PathLike, dataset, layer: str | None = None,
         acc.add(i, rows, ep, _pool(x, pool).float().numpy())  # states: raw, not normalized
     digest = file_sha256(lp.path / "model.safetensors")[:16]
     return acc.bundle({"name": display_name(path, lp.path), "source": "lerobot",
-                       "checkpoint": os.fspath(lp.path), "checkpoint_sha256": digest,
+                       "checkpoint": os.path.abspath(lp.path), "checkpoint_sha256": digest,
                        "policy_type": lp.type, "lerobot_version": lp.version, "layer": layer,
                        "layout": layout, "pooling": pool, "n_obs_steps": n_obs,
-                       "dataset": os.fspath(dataset.root), "stride": stride})
+                       "dataset": os.path.abspath(dataset.root), "stride": stride})

@@ -10,7 +10,7 @@ from rsclviz.bundle import Bundle
 from rsclviz.cli import main
 from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
-from rsclviz.extract import capture, checkpoint_bundle
+from rsclviz.extract import capture, checkpoint_bundle, reference_bundle
 from rsclviz.model.config import TrainConfig
 from rsclviz.policy import load_policy
 from rsclviz.train.trainer import train
@@ -51,6 +51,18 @@ def test_layers_pools_and_provenance(run):
     bb = checkpoint_bundle(root / "run", ds, layer="backbone", pool="flatten", stride=5)
     assert np.allclose(bb.embeddings[6], tokens.reshape(1, -1)[0].numpy(), atol=1e-5)
     assert Bundle.load(h.save(root / "h.npz")).meta == h.meta
+
+
+def test_provenance_paths_are_absolute_when_given_relative(run, monkeypatch):
+    """A bundle (and an analyze report) read from another directory still names its checkpoint
+    and dataset: relative paths are recorded as absolute ones (symlinks kept, not resolved)."""
+    root, data = run
+    (root / "named run").symlink_to(root / "run")
+    monkeypatch.chdir(root)
+    b = checkpoint_bundle("named run", open_dataset(data.name), stride=10)
+    ref = reference_bundle(open_dataset(data.name), "proprio", stride=10)
+    assert b.meta["checkpoint"] == str(root / "named run") and b.meta["name"] == "named run"
+    assert b.meta["dataset"] == ref.meta["dataset"] == str(data)
 
 
 def test_capture_by_forward_hook_on_any_module(run):
