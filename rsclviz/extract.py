@@ -343,8 +343,8 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
     cfg = policy.config
     name = f"{run_dir.name}: {layer}" if layer != "adapter" else run_dir.name
     # the training settings a reader of the bundle needs to tell models apart: the objective and
-    # what the decoder read beside the state (the embeddings do not depend on the latter three,
-    # the model that produced them does)
+    # what the decoder read beside the state (extraction itself uses none of them; the training
+    # that produced the weights did)
     return acc.bundle({"name": name, "source": "checkpoint", "checkpoint": os.path.abspath(run),
                        "checkpoint_sha256": digest, "layer": layer, "pooling": pool,
                        "rscl": bool(cfg.rscl), "rscl_reduction": cfg.rscl_reduction,
