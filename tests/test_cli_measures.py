@@ -77,6 +77,41 @@ def test_analyze_bad_input(tmp_path, capsys, args_fn, needle, bundle_from_arrays
     assert not (tmp_path / "r").exists()
 
 
+def test_name_sets_each_inputs_row_name(tmp_path, bundle_from_arrays):
+    _, bundle = bundle_from_arrays(tmp_path)
+    out = tmp_path / "rep"
+    assert main(["analyze", str(bundle), str(bundle), "--name", "action-only", "--name", "RS-CL (mean), B=64",
+                 "--out", str(out), "--n-perm", "20", "--n-boot", "100", "--no-figures"]) == 0
+    rows = json.loads((out / "report.json").read_text())["representations"]
+    assert [r["name"] for r in rows] == ["action-only", "RS-CL (mean), B=64"]
+    assert "| RS-CL (mean), B=64 |" in (out / "report.md").read_text()
+    # the names change nothing else: the same numbers as without them
+    out2 = tmp_path / "rep2"
+    assert main(["analyze", str(bundle), str(bundle), "--out", str(out2), "--n-perm", "20", "--n-boot", "100",
+                 "--no-figures"]) == 0
+    plain = json.loads((out2 / "report.json").read_text())["representations"]
+    for a, b in zip(rows, plain):
+        assert a["cknna"]["value"] == b["cknna"]["value"]
+        assert a["phase_accuracy"]["value"] == b["phase_accuracy"]["value"]
+
+
+@pytest.mark.parametrize("names,needle", [
+    (["a"], "--name given 1 time(s) for 2 input(s)"),
+    (["a", "b", "c"], "--name given 3 time(s) for 2 input(s)"),
+    (["a", " "], "--name: a row name is empty"),
+    (["a", "a"], "--name: ['a'] given more than once"),
+])
+def test_name_errors_before_any_output(tmp_path, capsys, bundle_from_arrays, names, needle):
+    _, bundle = bundle_from_arrays(tmp_path)
+    capsys.readouterr()
+    args = ["analyze", str(bundle), str(bundle), "--out", str(tmp_path / "r"), "--no-figures"]
+    for n in names:
+        args += ["--name", n]
+    assert main(args) == 2
+    assert needle in one_error_line(capsys)
+    assert not (tmp_path / "r").exists()
+
+
 def test_single_episode_and_unknown_keys_and_mismatch(tmp_path, capsys):
     rng = np.random.default_rng(0)
     base = dict(embeddings=rng.normal(size=(30, 4)).astype(np.float32),

@@ -108,6 +108,14 @@ def test_analyze_checkpoint_inputs_with_references(run, tmp_path, monkeypatch):
     rows = json.loads((out / "report.json").read_text())["representations"]
     assert [r["name"] for r in rows] == ["pre-trained backbone", "run", "ground-truth proprioceptive state"]
     assert rows[1]["meta"]["layer"] == "adapter" and rows[0]["meta"]["layer"] == "backbone"
+    # --name renames the input's row only; the reference rows keep theirs
+    out2 = tmp_path / "rep2"
+    assert main(["analyze", str(root / "run"), "--data", str(data), "--out", str(out2), "--stride", "2",
+                 "--k-cknna", "5", "--k-knn", "3", "--n-perm", "10", "--n-boot", "50", "--no-figures",
+                 "--name", "action-only"]) == 0
+    rows2 = json.loads((out2 / "report.json").read_text())["representations"]
+    assert [r["name"] for r in rows2] == ["pre-trained backbone", "action-only", "ground-truth proprioceptive state"]
+    assert rows2[1]["cknna"]["value"] == rows[1]["cknna"]["value"]
 
 
 def test_analyze_input_errors(run, tmp_path, capsys):

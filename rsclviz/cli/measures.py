@@ -95,6 +95,7 @@ def analyze(
     figure_task: Annotated[Optional[str], typer.Option(help="task (or group id) drawn in trajectory figures; default: the door task, else the first group")] = None,
     layer: Annotated[Optional[str], typer.Option(help="checkpoint layer: rsclviz adapter/backbone/summary/projector; LeRobot a module name (default per policy type)")] = None,
     layout: Annotated[Optional[str], typer.Option(help="LeRobot --layer output layout: batch-first or sequence-first")] = None,
+    row_names: Annotated[Optional[list[str]], typer.Option("--name", help="row name of each input, in order: repeat once per input (default: the bundle's name or the run directory's)")] = None,
 ) -> None:
     """Compute CKNNA, task-phase and scene KNN accuracy for each input; write a report and figures.
 
@@ -122,8 +123,9 @@ def analyze(
         check_output_file(out / name)
     refs = None if references is None else tuple(
         r.strip() for r in references.split(",") if r.strip() and r.strip() != "none")
+    names = check_names(row_names, inputs)   # before any work
     bundles = analysis_inputs(inputs, data=data, references=refs, stride=stride, progress=True,
-                              layer=layer, layout=layout)
+                              layer=layer, layout=layout, names=names)
     for b in bundles:
         check_measurable(b, protocol)
         if figures and methods:
@@ -163,13 +165,29 @@ def analyze(
                    + ", ".join(sorted({p.stem for p in paths})))
 
 
+def check_names(names: list[str] | None, inputs: list) -> list[str] | None:
+    """The `--name` values, checked: one non-empty, distinct name per input (None: none given)."""
+    if not names:
+        return None
+    if len(names) != len(inputs):
+        raise RsclvizError(f"--name given {len(names)} time(s) for {len(inputs)} input(s): give one per input, in order")
+    clean = [str(n).strip() for n in names]
+    if any(not n for n in clean):
+        raise RsclvizError("--name: a row name is empty")
+    dup = sorted({n for n in clean if clean.count(n) > 1})
+    if dup:
+        raise RsclvizError(f"--name: {dup} given more than once; rows must be told apart")
+    return clean
+
+
 def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None = None,
                     stride: int = 16, progress: bool = False, layer: str | None = None,
-                    layout: str | None = None) -> list[Bundle]:
+                    layout: str | None = None, names: list[str] | None = None) -> list[Bundle]:
     """The bundles to analyze, in the paper's row order: the pre-trained backbone reference,
     then each input (a bundle .npz, or a checkpoint extracted on `data` at its conditioning
     layer: rsclviz's adapter output, a LeRobot policy's per-type default, or `layer`), then the
-    ground-truth state reference.
+    ground-truth state reference. `names` (one per input, `check_names`) replaces the inputs'
+    display names (meta["name"]); the reference rows keep theirs.
 
     references None = automatic: "backbone" when an rsclviz checkpoint is among the inputs (its
     frozen pre-trained backbone; LeRobot policies fine-tune theirs, so they have none) and
@@ -212,14 +230,15 @@ def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None 
     if "backbone" in refs:
         b = checkpoint_bundle(native[0], ds, layer="backbone", stride=stride, progress=progress)
         out.append(dataclasses.replace(b, meta={**b.meta, "name": "pre-trained backbone"}))
-    for p in inputs:
+    names = check_names(names, inputs)
+    for i, p in enumerate(inputs):
         if kinds[p] is None:
-            out.append(Bundle.load(p))
+            b = Bundle.load(p)
         else:
             rs_layer = layer if kinds[p] == "lerobot" else (layer or "adapter")
-            out.append(extract_checkpoint(p, ds, layer=rs_layer,
-                                          layout=layout if kinds[p] == "lerobot" else None,
-                                          stride=stride, progress=progress))
+            b = extract_checkpoint(p, ds, layer=rs_layer, layout=layout if kinds[p] == "lerobot" else None,
+                                   stride=stride, progress=progress)
+        out.append(dataclasses.replace(b, meta={**b.meta, "name": names[i]}) if names else b)
     if "proprio" in refs:
         out.append(reference_bundle(ds, "proprio", stride=stride, progress=progress))
     return out
