@@ -19,6 +19,10 @@ and writes `rscl_seeds.md` / `rscl_seeds.json`:
   every neighbour and CKNNA with same-episode neighbours excluded);
 - closed-loop success per task and model: successes pooled over seeds with a 95% Wilson interval,
   and each seed's count (the models of training seed s meet evaluation seed s's initial states);
+- for each RS-CL model, the paired comparison with action-only on each task: the same training
+  seed and evaluation episode (task, family, variant, episode seed) for both, the episodes only
+  action-only solved / only the RS-CL model solved, and the exact two-sided McNemar p (binomial
+  on the discordant pairs), with the Bonferroni threshold over the comparisons in the table;
 - optimisation per model: final L_FM, and for RS-CL models the contrastive loss against its floor
   (the soft targets' entropy): gap = L_RS-CL - floor over the first and the last 10 steps, and
   their ratio (issue 11 item 3 asks for <= 0.3).
@@ -104,6 +108,43 @@ def success_cells(evals: dict[int, dict], tasks: list[str]) -> list[str]:
         cells.append(f"{k}/{n} = {100 * pool['value']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] "
                      f"(seeds: {', '.join(str(e['successes']) for e in per)})")
     return cells
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Exact two-sided McNemar p of b = only_a, c = only_b discordant pairs: the binomial test of
+    b successes in b + c trials at 1/2 (scipy's binomtest); 1.0 without discordant pairs."""
+    from scipy.stats import binomtest
+
+    n = int(only_a) + int(only_b)
+    return 1.0 if n == 0 else float(binomtest(int(only_a), n, 0.5).pvalue)
+
+
+def _episode_key(r: dict) -> tuple:
+    """What fixes an evaluation episode's initial state: task, family, variant, episode seed."""
+    return (r.get("task"), r["family"], r["variant"], r["seed"])
+
+
+def paired_counts(base: dict[int, dict], other: dict[int, dict], task: str) -> tuple[int, int, int] | None:
+    """(only base solved, only other solved, pairs) over the training seeds both were evaluated on
+    for `task`, from {seed: {task: eval.json}} with per-episode results; each episode of seed s
+    paired with the same episode of the other model's seed s. None unless every such seed's two
+    evaluations hold the same episodes (another evaluation seed or count cannot be paired)."""
+    only_a = only_b = pairs = 0
+    seeds = sorted(s for s in base if task in base[s] and s in other and task in other[s])
+    if not seeds:
+        return None
+    for s in seeds:
+        ea, eb = base[s][task].get("per_episode"), other[s][task].get("per_episode")
+        if not ea or not eb:
+            return None
+        a = {_episode_key(r): bool(r["success"]) for r in ea}
+        b = {_episode_key(r): bool(r["success"]) for r in eb}
+        if a.keys() != b.keys() or len(a) != len(ea):
+            return None
+        only_a += sum(a[k] and not b[k] for k in a)
+        only_b += sum(b[k] and not a[k] for k in a)
+        pairs += len(a)
+    return only_a, only_b, pairs
 
 
 class Model(NamedTuple):
@@ -238,11 +279,29 @@ def main() -> None:
             else:
                 opt += ["", "", "", ""]
             opt_rows.append(opt)
+    base = next((m for m in models if m.kind == "action_only"), None)
+    paired: dict = {}
     for h in reversed(horizons):   # the paper's protocol (16) first
         for m in models:
             if h in m.evals:
                 label = m.title if len(horizons) == 1 else f"{m.title}, E = {h}"
                 succ_rows.append([label] + success_cells(m.evals[h], tasks))
+                if base is None or m is base or h not in base.evals:
+                    continue
+                cells = []
+                for t in tasks:
+                    c = paired_counts(base.evals[h], m.evals[h], t)
+                    if c is None:
+                        cells.append("n/a (not the same episodes)")
+                        continue
+                    p = mcnemar_exact(c[0], c[1])
+                    paired.setdefault(m.kind, {}).setdefault(h, {})[t] = {
+                        "only_action_only": c[0], "only_this": c[1], "pairs": c[2], "p": p}
+                    cells.append(f"{c[0]} / {c[1]}, p = {p:.3f}")
+                succ_rows.append(["paired vs action-only"] + cells)
+    n_tests = sum(len(per) for by_h in paired.values() for per in by_h.values())
+    for kind, by_h in paired.items():
+        result["models"][kind]["paired_vs_action_only"] = by_h
     from rsclviz.io import write_json, write_text
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -259,6 +318,10 @@ def main() -> None:
                   "same initial states",
                   f"- {' / '.join(map(str, horizons))} of each predicted chunk's 16 actions executed before re-planning"
                   + (" (E)" if len(horizons) > 1 else "")]
+        if n_tests:
+            lines += ["- paired vs action-only: the same training seed and evaluation episode for both; episodes "
+                      "only action-only solved / only the model above solved, exact two-sided McNemar p; "
+                      f"Bonferroni over the {n_tests} comparisons: p < {0.05 / n_tests:.4f}"]
     if opt_rows:
         lines += ["", f"## Optimisation (means over the first / last {WINDOW} steps)", ""]
         lines += table_lines(["model", "final L_FM", "L_RS-CL start", "L_RS-CL end", "floor (end)",

@@ -134,3 +134,68 @@ def test_two_evaluations_of_one_task_and_horizon_are_refused(tmp_path):
     shutil.copytree(a0 / "eval_e16_reach", a0 / "eval_reach")
     with pytest.raises(SystemExit, match="a second evaluation of reach with 16 actions per chunk"):
         analyze_models([_analyze_report(tmp_path, "an", [("a0", a0, 0.5)])])
+
+
+def test_exact_mcnemar_matches_the_binomial_closed_form():
+    from math import comb
+
+    from rscl_seeds import mcnemar_exact
+
+    # two-sided exact test = 2 * P(X <= min(b, c)) for X ~ Bin(b + c, 1/2), capped at 1
+    for b, c in [(0, 5), (1, 9), (9, 1), (34, 51), (66, 34), (3, 3)]:
+        n, k = b + c, min(b, c)
+        closed = min(1.0, 2 * sum(comb(n, i) for i in range(k + 1)) / 2 ** n)
+        assert mcnemar_exact(b, c) == pytest.approx(closed, rel=1e-9), (b, c)
+    assert mcnemar_exact(0, 5) == pytest.approx(0.0625) and mcnemar_exact(0, 0) == 1.0
+
+
+def _episodes(task: str, outcomes: list[bool], seed0: int = 0) -> list[dict]:
+    return [{"index": i, "task": task, "family": i % 4, "variant": i, "seed": seed0 + i, "success": o}
+            for i, o in enumerate(outcomes)]
+
+
+def test_paired_counts_pair_each_episode_with_itself_over_seeds():
+    from rscl_seeds import paired_counts
+
+    ev = lambda eps: {"reach": {"per_episode": eps}}  # noqa: E731
+    a = {0: ev(_episodes("reach", [True, True, False, False])), 1: ev(_episodes("reach", [True, False]))}
+    b = {0: ev(_episodes("reach", [True, False, True, False])), 1: ev(_episodes("reach", [False, True]))}
+    assert paired_counts(a, b, "reach") == (2, 2, 6)
+    # listed in another order: the same pairs
+    b[0]["reach"]["per_episode"] = b[0]["reach"]["per_episode"][::-1]
+    assert paired_counts(a, b, "reach") == (2, 2, 6)
+    # episodes with the same total but other initial states (another evaluation seed) are not paired
+    b[1] = ev(_episodes("reach", [False, True], seed0=100))
+    assert paired_counts(a, b, "reach") is None
+    # an evaluation without per-episode results, or a task neither has, cannot be paired
+    assert paired_counts({0: {"reach": {"successes": 1}}}, a, "reach") is None
+    assert paired_counts(a, b, "open_door") is None
+
+
+def test_the_table_gives_each_rscl_model_its_paired_row(tmp_path, monkeypatch, capsys):
+    import json
+
+    import rscl_seeds
+
+    dirs = []
+    for seed in (0, 1):
+        a = _hand_run(tmp_path, f"ao{seed}", seed, False, "mean", {})
+        r = _hand_run(tmp_path, f"rs{seed}", seed, True, "mean", {})
+        for run, outcomes in ((a, [True] * 6 + [False] * 4), (r, [False] * 6 + [True] * 2 + [False] * 2)):
+            d = run / "eval_e16_reach"
+            d.mkdir()
+            (d / "eval.json").write_text(json.dumps({
+                "protocol": {"task": "reach", "execute": 16}, "successes": sum(outcomes), "episodes": 10,
+                "success_rate": sum(outcomes) / 10, "ci95": [0, 1], "per_episode": _episodes("reach", outcomes)}))
+        dirs.append(_analyze_report(tmp_path, f"an{seed}", [(f"ao{seed}", a, 0.5), (f"rs{seed}", r, 0.6)]))
+    out = tmp_path / "out"
+    monkeypatch.setattr(sys, "argv", ["rscl_seeds.py", "--analyze", *map(str, dirs), "--out", str(out)])
+    rscl_seeds.main()
+    md = (out / "rscl_seeds.md").read_text()
+    # per seed: 6 only action-only solved (episodes 0-5), 2 only RS-CL (6-7); pooled 12 / 4
+    p = rscl_seeds.mcnemar_exact(12, 4)
+    assert f"| paired vs action-only | 12 / 4, p = {p:.3f} |" in md
+    assert "Bonferroni over the 1 comparisons: p < 0.0500" in md
+    res = json.loads((out / "rscl_seeds.json").read_text())
+    assert res["models"]["rscl"]["paired_vs_action_only"]["16"]["reach"] == {
+        "only_action_only": 12, "only_this": 4, "pairs": 20, "p": pytest.approx(p)}
