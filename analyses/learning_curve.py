@@ -14,7 +14,10 @@ Writes `learning_curve.json`, `learning_curve.md` and `learning_curve.png/.pdf` 
 Wilson intervals against minutes, one panel per task).
 
 Usage:
-    python analyses/learning_curve.py --run runs/quick [--episodes 20] [--tasks reach,open_door]
+    python analyses/learning_curve.py --run runs/quick [--episodes 20] [--tasks reach,open_door] [--execute 16,4]
+
+(`--execute`: actions executed per predicted chunk before re-planning, each scored as its own
+curve, "<model>, E = <e>", when more than one is given.)
 
 (`--tasks` defaults to the pipeline's tasks.)
 """
@@ -120,10 +123,18 @@ def main() -> None:
     ap.add_argument("--tasks", default=None, help="tasks to score (default: the pipeline's)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed stream")
+    ap.add_argument("--execute", default="16", help="comma list of actions executed per chunk (E) to score")
     args = ap.parse_args()
     from rsclviz.evaluate import evaluate
     from rsclviz.io import write_json
     from rsclviz.train.checkpoint import read_metrics
+
+    try:
+        horizons = [int(e) for e in args.execute.split(",") if e.strip()]
+    except ValueError:
+        horizons = []
+    if not horizons or any(e < 1 or e > 16 for e in horizons):
+        raise SystemExit(f"--execute {args.execute!r}: give actions per chunk in 1..16, e.g. 16,4")
 
     runs = sorted(p for p in (args.run / "runs").iterdir() if p.is_dir()) if (args.run / "runs").is_dir() else []
     if not runs:
@@ -131,11 +142,11 @@ def main() -> None:
     tasks = pipeline_tasks(args.run) if args.tasks is None else [t.strip() for t in args.tasks.split(",") if t.strip()]
     points: list[dict] = []
 
-    def score(model: str, step: int, minutes: float | None, target: str | Path) -> None:
+    def score(model: str, step: int, minutes: float | None, target: str | Path, execute: int = 16) -> None:
         for task in tasks:
             r = evaluate(str(target), task, episodes=args.episodes, seed=args.seed, workers=args.workers,
-                         progress=False)
-            points.append({"model": model, "step": step, "minutes": minutes, "task": task,
+                         progress=False, execute=execute)
+            points.append({"model": model, "step": step, "minutes": minutes, "task": task, "execute": execute,
                            "successes": r["successes"], "episodes": r["episodes"],
                            "success_rate": r["success_rate"], "ci95": r["ci95"]})
             print(f"{model} step {step} ({'' if minutes is None else f'{minutes:.1f} min'}) {task}: "
@@ -145,16 +156,20 @@ def main() -> None:
     for run in runs:
         curve = training_minutes(read_metrics(run / "metrics.jsonl"))
         for step, ck in checkpoints(run):
-            score(run.name, step, minutes_at(curve, step), ck)
+            for e in horizons:
+                score(run.name if len(horizons) == 1 else f"{run.name}, E = {e}", step,
+                      minutes_at(curve, step), ck, execute=e)
 
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "learning_curve.json",
-               {"run": str(args.run), "episodes": args.episodes, "seed": args.seed, "points": points})
+               {"run": str(args.run), "episodes": args.episodes, "seed": args.seed, "execute": horizons,
+                "points": points})
     header, rows = curve_table(points)
     write_markdown(args.out / "learning_curve.md", "Closed-loop success against training minutes",
                    header, rows,
                    [f"{args.episodes} evaluation episodes per task and checkpoint (seed stream {args.seed}, "
-                    "training scene families, new initial states); 95% Wilson intervals",
+                    "training scene families, new initial states); 95% Wilson intervals; "
+                    f"E = {' / '.join(map(str, horizons))} of each predicted chunk's 16 actions executed before re-planning",
                     "training minutes: wall clock of the run's training loop up to that step "
                     "(summed over resumed sessions)"])
     paths = plot(points, args.out / "learning_curve")
