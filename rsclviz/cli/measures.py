@@ -199,6 +199,7 @@ def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None 
     from rsclviz.validate import check_int
 
     check_int("stride", stride, 1)   # also when only bundles come (then it is unused)
+    names = check_names(names, inputs)
     kinds = {}
     for p in inputs:
         if not Path(p).exists():
@@ -230,7 +231,6 @@ def analysis_inputs(inputs: list, data=None, references: tuple[str, ...] | None 
     if "backbone" in refs:
         b = checkpoint_bundle(native[0], ds, layer="backbone", stride=stride, progress=progress)
         out.append(dataclasses.replace(b, meta={**b.meta, "name": "pre-trained backbone"}))
-    names = check_names(names, inputs)
     for i, p in enumerate(inputs):
         if kinds[p] is None:
             b = Bundle.load(p)
