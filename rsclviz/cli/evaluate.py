@@ -27,6 +27,7 @@ def evaluate(
     states_from: Annotated[Optional[Path], typer.Option(
         help="evaluate on the initial states and scenes of this generated dataset's episodes "
              "(e.g. the training data) instead of new ones")] = None,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> None:
     """Roll the policy out from the expert's randomized initial states and score it."""
     from rsclviz.evaluate import evaluate as run_eval
@@ -53,7 +54,8 @@ def evaluate(
         check_output_file(Path(out) / "eval.json")
     res = run_eval(checkpoint, task, episodes=episodes, families=fams, held_out=held_out,
                    seed=seed, workers=workers, execute=execute,
-                   record_rrd=None if not record_rrd else Path(out) / "rollouts.rrd", states_from=states_from, batch=batch)
+                   record_rrd=None if not record_rrd else Path(out) / "rollouts.rrd", states_from=states_from, batch=batch,
+                   progress=progress)
     lo, hi = res["ci95"]
     typer.echo(f"{task}: {res['successes']}/{res['episodes']} = {100 * res['success_rate']:.1f}% "
                f"(95% Wilson [{100 * lo:.1f}, {100 * hi:.1f}]), mean length {res['mean_length']:.0f} steps")

@@ -42,6 +42,7 @@ def pretrain_backbone_cmd(
                                                            "(default: the size's, 64 for small)")] = None,
     own_arm: Annotated[float, typer.Option(help="grounding: fraction of annotated scenes showing the arm of an "
                                                 "expert rollout in their own layout (0..1)")] = 0.0,
+    progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
     from rsclviz.errors import RsclvizError
@@ -53,7 +54,8 @@ def pretrain_backbone_cmd(
     summary = pretrain_backbone(data, out, size=size, steps=steps, batch_size=batch_size, seed=seed,
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
                                 coords=coords, jitter=jitter, positives=positives, detect=detect,
-                                keypoints=keypoints, locate=locate, fuse=fuse, image_size=image_size, own_arm=own_arm)
+                                keypoints=keypoints, locate=locate, fuse=fuse, image_size=image_size, own_arm=own_arm,
+                                progress=progress)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")
 
