@@ -139,7 +139,7 @@ def paired_counts(base: dict[int, dict], other: dict[int, dict], task: str) -> t
             return None
         a = {_episode_key(r): bool(r["success"]) for r in ea}
         b = {_episode_key(r): bool(r["success"]) for r in eb}
-        if a.keys() != b.keys() or len(a) != len(ea):
+        if a.keys() != b.keys() or len(a) != len(ea) or len(b) != len(eb):   # same episodes, none twice
             return None
         only_a += sum(a[k] and not b[k] for k in a)
         only_b += sum(b[k] and not a[k] for k in a)

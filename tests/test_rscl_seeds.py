@@ -167,6 +167,9 @@ def test_paired_counts_pair_each_episode_with_itself_over_seeds():
     # episodes with the same total but other initial states (another evaluation seed) are not paired
     b[1] = ev(_episodes("reach", [False, True], seed0=100))
     assert paired_counts(a, b, "reach") is None
+    # an episode listed twice in one evaluation cannot be paired
+    twice = {0: ev(_episodes("reach", [True, False, True, False]) + _episodes("reach", [True]))}
+    assert paired_counts({0: a[0]}, twice, "reach") is None and paired_counts(twice, {0: a[0]}, "reach") is None
     # an evaluation without per-episode results, or a task neither has, cannot be paired
     assert paired_counts({0: {"reach": {"successes": 1}}}, a, "reach") is None
     assert paired_counts(a, b, "open_door") is None
