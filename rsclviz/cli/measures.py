@@ -123,9 +123,8 @@ def analyze(
         check_output_file(out / name)
     refs = None if references is None else tuple(
         r.strip() for r in references.split(",") if r.strip() and r.strip() != "none")
-    names = check_names(row_names, inputs)   # before any work
     bundles = analysis_inputs(inputs, data=data, references=refs, stride=stride, progress=True,
-                              layer=layer, layout=layout, names=names)
+                              layer=layer, layout=layout, names=row_names)   # checks names before any work
     for b in bundles:
         check_measurable(b, protocol)
         if figures and methods:
