@@ -351,6 +351,7 @@ def checkpoint_bundle(run, dataset, layer: str = "adapter", pool: str = "mean", 
                        "oracle_objects": bool(cfg.oracle_objects),
                        "perceived_objects": bool(cfg.perceived_objects),
                        "perceived_own_task": bool(cfg.perceived_own_task),
+                       "perceived_wrist": bool(cfg.perceived_wrist),
                        "perceived_training": cfg.perceived_training,
                        "dataset": os.path.abspath(dataset.root), "stride": stride})
 

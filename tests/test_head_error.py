@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "analyses"))
-from head_error import error_rows  # noqa: E402
+from head_error import BANDS, band_rows, error_rows  # noqa: E402
 
 
 def test_known_offsets_give_their_norm_per_fifth_and_masked_rows_are_left_out():
@@ -37,3 +37,18 @@ def test_a_fifth_without_frames_is_nan_and_progress_one_falls_in_the_last():
     r = rows["a"]
     assert np.isclose(r["fifth_1"], 1.0) and np.isclose(r["fifth_5"], 2.0)
     assert all(np.isnan(r[f"fifth_{k}"]) for k in (2, 3, 4))
+
+
+def test_distance_bands_split_by_the_tcps_true_distance_in_the_objects_own_coordinates():
+    slices = {"a": slice(0, 3), "p": slice(3, 5)}      # p: an x-y object (the place target)
+    labels = np.zeros((4, 5))
+    tcp = np.array([[0.01, 0, 0], [0.04, 0, 0], [0.0, 0.0, 0.5], [0.3, 0, 0]])   # 1, 4, 50, 30 cm from a
+    pred = np.zeros((4, 5))
+    pred[:, 0] = [0.01, 0.02, 0.03, 0.04]
+    mask = np.ones((4, 5))
+    out = band_rows(pred, labels, mask, tcp, slices)
+    assert len(out["a"]) == len(BANDS) - 1
+    assert out["a"][0] == (1, 1.0) and out["a"][1] == (1, 2.0) and out["a"][2][0] == 0
+    assert out["a"][4][0] == 2 and np.isclose(out["a"][4][1], np.sqrt((9 + 16) / 2))
+    # the place target ignores z: the frame 50 cm above it is 0 cm away in x-y
+    assert [n for n, _ in out["p"]] == [2, 1, 0, 0, 1]

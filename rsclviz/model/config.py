@@ -96,6 +96,12 @@ class TrainConfig:
     #                                   (it is trained on present ones only; measured in
     #                                   analyses/results/perceived_objects_paper.md). Prediction
     #                                   needs the instructions (`Policy.predict(..., instructions=)`)
+    perceived_wrist: bool = False     # with perceived_objects: each object's estimate moves to the
+    #                                   wrist view's where the wrist camera sees it within ~6 cm of
+    #                                   the TCP (rsclviz.model.wrist: its supervised keypoint, a
+    #                                   depth read-out, the camera's mount and the TCP's rotation);
+    #                                   needs a backbone pre-trained with --locate and a wrist
+    #                                   camera (its wrist_head.safetensors)
     # -- RS-CL -------------------------------------------------------------------------------
     rscl: bool = True
     tau: float = 0.2
@@ -191,6 +197,9 @@ class TrainConfig:
             bad(f"perceived_training = {self.perceived_training!r} sets what the perceived objects' "
                 "input holds in training and needs perceived_objects = true")
         check_bool("perceived_own_task", self.perceived_own_task, w)
+        check_bool("perceived_wrist", self.perceived_wrist, w)
+        if self.perceived_wrist and not self.perceived_objects:
+            bad("perceived_wrist refines the perceived objects' input and needs perceived_objects = true")
         if self.perceived_own_task and not self.perceived_objects:
             bad("perceived_own_task masks the perceived objects' input and needs perceived_objects = true")
         if self.oracle_noise > 0 and not self.oracle_objects:

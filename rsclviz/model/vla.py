@@ -32,6 +32,7 @@ from rsclviz.model.flow import euler_sample, fm_loss, interpolate, time_bucket
 from rsclviz.model.normalize import MinMax
 from rsclviz.model.projector import Projector
 from rsclviz.model.readout import ObjectReadout
+from rsclviz.model.wrist import WristReadout
 
 
 class VLA(nn.Module):
@@ -128,6 +129,8 @@ class VLA(nn.Module):
         if self.readout is not None:
             ro = self.readout
             m["readout"] = {"n_tokens": ro.n_tokens, "image_slice": list(ro.image_slice), "dim": ro.dim}
+            if ro.wrist is not None:
+                m["readout"]["wrist"] = {"slice": list(ro.wrist.wrist_slice), "objects": ro.wrist.n_objects}
         return m
 
     @classmethod
@@ -136,6 +139,9 @@ class VLA(nn.Module):
         ro, z_o = None, None
         if meta.get("readout") is not None:   # shapes only: the head's tensors come with the weights
             r = meta["readout"]
-            ro = ObjectReadout(int(r["n_tokens"]), tuple(r["image_slice"]), meta["d_cond"], int(r["dim"]))
+            wr = r.get("wrist")
+            wrist = (WristReadout(int(r["n_tokens"]), tuple(wr["slice"]), meta["d_cond"], int(wr["objects"]))
+                     if wr is not None else None)
+            ro = ObjectReadout(int(r["n_tokens"]), tuple(r["image_slice"]), meta["d_cond"], int(r["dim"]), wrist)
             z_o = torch.zeros(ro.dim)
         return cls(cfg, meta["d_cond"], z_s, z_s, z_a, z_a, ro, z_o, z_o)   # statistics come with the weights

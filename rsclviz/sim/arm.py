@@ -41,6 +41,9 @@ _FORCE = (200, 200, 120, 150, 50, 50, 30)
 # Wrist camera in the hand frame: behind and above the palm, looking past the fingertips.
 WRIST_CAM_POS = np.array([-0.085, 0.0, 0.02])
 WRIST_CAM_TARGET = np.array([0.0, 0.0, 0.25])
+WRIST_CAM_UP = (-1.0, 0.0, 0.0)
+WRIST_CAM_FOVY = 75.0   # degrees, vertical
+TCP_IN_HAND = np.array([0.0, 0.0, 0.08])   # the tcp site in the hand body (same orientation)
 
 ARM_RGBA = "0.86 0.87 0.89 1"
 JOINT_RGBA = "0.18 0.19 0.22 1"
@@ -92,8 +95,8 @@ def _hand_xml() -> str:
     return f"""
                     <body name="hand" pos="0 0 0.07" gravcomp="1">
                       <geom name="palm" type="box" size="0.022 0.058 0.02" pos="0 0 0.02" class="arm" rgba="{JOINT_RGBA}"/>
-                      <site name="tcp" pos="0 0 0.08" size="0.005" rgba="1 0 0 0" group="4"/>
-                      <camera name="wrist" pos="{fmt(WRIST_CAM_POS)}" xyaxes="{look_at_xyaxes(WRIST_CAM_POS, WRIST_CAM_TARGET, up=(-1, 0, 0))}" fovy="75"/>
+                      <site name="tcp" pos="{fmt(TCP_IN_HAND)}" size="0.005" rgba="1 0 0 0" group="4"/>
+                      <camera name="wrist" pos="{fmt(WRIST_CAM_POS)}" xyaxes="{look_at_xyaxes(WRIST_CAM_POS, WRIST_CAM_TARGET, up=WRIST_CAM_UP)}" fovy="{WRIST_CAM_FOVY:g}"/>
                       <geom type="cylinder" fromto="-0.022 0 0.0 -0.065 0 0.0" size="0.012" class="arm" rgba="{JOINT_RGBA}"/>
                       <body name="finger_left" gravcomp="1">
                         <joint name="finger_left" type="slide" axis="0 1 0" range="0 {fm}" class="finger"/>
@@ -133,6 +136,17 @@ def arm_actuators_xml() -> str:
         lines.append(f'<position name="act_{name}" joint="{name}" kp="1500" kv="20" '
                      f'ctrlrange="0 {FINGER_MAX}" forcerange="-25 25"/>')
     return "\n    ".join(lines)
+
+
+def wrist_camera_mount() -> tuple[np.ndarray, np.ndarray, float]:
+    """The wrist camera's fixed mount: (its axes in the TCP frame [3, 3] (columns x, y, z; it looks
+    along -z), its position minus the TCP in the TCP frame [3] (m), tan of half its field of view)."""
+    fwd = WRIST_CAM_TARGET - WRIST_CAM_POS
+    fwd = fwd / np.linalg.norm(fwd)
+    x = np.cross(fwd, WRIST_CAM_UP)
+    x /= np.linalg.norm(x)
+    y = np.cross(x, fwd)
+    return np.stack([x, y, np.cross(x, y)], 1), WRIST_CAM_POS - TCP_IN_HAND, float(np.tan(np.deg2rad(WRIST_CAM_FOVY) / 2))
 
 
 def finger_target(gripper_command: float) -> float:

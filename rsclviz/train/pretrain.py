@@ -39,8 +39,10 @@ from rsclviz.datasets.reader import open_dataset
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_path, check_output_dir, removed_on_failure, write_json, write_text
 from rsclviz.model.backbone import (META, N_OBJECTS, Backbone, BackboneConfig, preprocess, save_backbone,
-                                    spatial_soft_argmax)
+                                    sinusoid, spatial_soft_argmax)
+from rsclviz.model.wrist import WristReadout, unproject
 from rsclviz.progress import make_progress
+from rsclviz.train.wrist_head import WRIST_HEAD, fit_wrist_head, in_view, save_wrist_head
 from rsclviz.validate import MAX_THREADS, MAX_WORKERS, check_int
 
 # rsclviz.sim (mujoco, the EGL setup) is imported inside the grounding functions: SimCLR
@@ -504,13 +506,57 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
                 rms = lambda e: round(100 * float(e.pow(2).sum(1).mean().sqrt()), 2)  # noqa: E731
                 errors[name] = {"head_cm": rms(pv[rows][:, sl] - yy), "mean_cm": rms(yy - mu[sl]),
                                 **({"fused_cm": rms(pf[rows][:, sl] - yy)} if pf is not None else {})}
+    wrist, wrist_report = _fit_wrist(model, as_input, fr, tr, np.flatnonzero(val), cfg)
     summary = _finish(model, out, log, elapsed, ds,
-                      {"scenes": cfg.scenes, "frames": int(n), "tasks": tasks, "families": fams,
+                      {"scenes": cfg.scenes, "frames": int(n), "tasks": tasks, "families": fams, **wrist_report,
                        "render_s": round(t_render, 1), "heldout_scenes": int(len(np.unique(fr.episode[val]))),
                        "heldout_error": errors, **({"heldout_detection_px": detection} if detection else {}),
                        **({"heldout_keypoint_px": keypoint_px} if keypoint_px else {})})
     save_head(head, mu, Path(out) / HEAD, backbone_sha256=model.fingerprint)
+    if wrist is not None:
+        save_wrist_head(wrist, Path(out) / WRIST_HEAD, backbone_sha256=model.fingerprint)
     return summary
+
+
+def _fit_wrist(model: Backbone, as_input, fr, tr: np.ndarray, vi: np.ndarray,
+               cfg: BackboneConfig) -> tuple[dict[str, torch.Tensor] | None, dict[str, Any]]:
+    """With located keypoints and a wrist camera: the wrist head (`rsclviz.train.wrist_head`) fitted
+    on the training scenes' frames, and its held-out report (camera-frame RMSE in cm per object
+    where the object is in view; visibility accuracy). (None, {"wrist_head": why not}) otherwise."""
+    from rsclviz.sim.annotated import label_slices
+    from rsclviz.sim.arm import wrist_camera_mount
+
+    if cfg.locate <= 0 or "wrist" not in cfg.cameras:
+        return None, {}
+    w, k = cfg.cameras.index("wrist"), cfg.tokens_per_view()
+    n = len(fr.images)
+    model.eval()
+    with torch.no_grad():   # the wrist view's tokens, no position code: [n, k * d]
+        feats = torch.cat([model.image_tokens(as_input(np.arange(s, min(s + 256, n))))[0][:, w * k:(w + 1) * k].flatten(1)
+                           for s in range(0, n, 256)]).numpy()
+    model.train()
+    pixels = fr.pixels[:, w, :N_OBJECTS].astype(np.float64)
+    present = fr.mask[:, [sl.start for sl in label_slices().values()]] > 0
+    rot, offset, tan_half = wrist_camera_mount()
+    try:
+        head = fit_wrist_head(feats[tr], pixels[tr], present[tr], rot, offset, tan_half)
+    except RsclvizError as e:   # a small pre-training (tests, `tiny`) may not show every object both ways
+        return None, {"wrist_head": f"not fitted ({e})"}
+    report: dict[str, Any] = {}
+    if len(vi):
+        wr = WristReadout.from_head(head, model.encoder.kp_token.weight.detach(), model.encoder.kp_token.bias.detach(),
+                                    (0, k), k, cfg.d)
+        with torch.no_grad():
+            tok = torch.from_numpy(feats[vi]).reshape(len(vi), k, cfg.d) + sinusoid(k, cfg.d)
+            p_cam, seen = wr.camera_points(tok)
+        truth = unproject(torch.from_numpy(pixels[vi]), torch.from_numpy(pixels[vi][..., 2]), tan_half)
+        vis = torch.from_numpy(in_view(pixels[vi]) & present[vi])
+        for j, name in enumerate(label_slices()):
+            if vis[:, j].any():
+                e = (p_cam[:, j].double() - truth[:, j])[vis[:, j]]
+                report[name] = {"wrist_cm": round(100 * float(e.pow(2).sum(1).mean().sqrt()), 2),
+                                "seen_accuracy": round(float(((seen[:, j] > 0.5) == vis[:, j])[torch.from_numpy(present[vi, j])].float().mean()), 3)}
+    return head, {"heldout_wrist": report}
 
 
 def save_head(head: nn.Linear, mu: torch.Tensor, path: Path, backbone_sha256: str = "") -> None:

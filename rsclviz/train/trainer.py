@@ -45,6 +45,7 @@ from rsclviz.model.config import TrainConfig
 from rsclviz.model.flow import sample_time
 from rsclviz.model.normalize import MinMax
 from rsclviz.model.readout import ObjectReadout
+from rsclviz.model.wrist import WristReadout
 from rsclviz.model.vla import VLA
 from rsclviz.progress import make_progress
 from rsclviz.train import checkpoint as ckpt
@@ -55,6 +56,7 @@ from rsclviz.train.pretrain import HEAD, head_backbone, load_head
 from rsclviz.train.distributed import DistInfo, all_reduce_sum, barrier, gather_keep_grad, init_from_env
 from rsclviz.train.rscl import rscl_loss, soft_targets
 from rsclviz.train.schedule import lambda_at, lr_at
+from rsclviz.train.wrist_head import WRIST_HEAD, load_wrist_head
 
 StepCallback = Callable[[int, dict], None]
 
@@ -235,7 +237,7 @@ def _training_data(data, backbone, cfg: TrainConfig, cache_dir, use_cache: bool,
     if truth:
         check_oracle_dataset(ds)   # before the frames are encoded
     if cfg.perceived_objects:
-        object_readout(backbone, bb, len(bb.cameras))   # refused before the frames are encoded
+        object_readout(backbone, bb, len(bb.cameras), cfg.perceived_wrist)   # refused before the frames are encoded
     if not use_cache:
         return (ds, bb, _with_owners(ds, TrainData.from_backbone(ds, bb, cfg.horizon, truth), cfg),
                 {"path": None, "status": "disabled (re-encoding every batch)"})
@@ -278,15 +280,16 @@ def _model(ds, bb, cfg: TrainConfig, tdata: TrainData, backbone=None) -> VLA:
         s_lo, s_hi = [*s_lo, *extra.min(0).tolist()], [*s_hi, *extra.max(0).tolist()]
     if not cfg.perceived_objects:
         return VLA(cfg, bb.d, s_lo, s_hi, a_lo, a_hi)
-    ro = object_readout(backbone, bb, len(bb.cameras))
+    ro = object_readout(backbone, bb, len(bb.cameras), cfg.perceived_wrist)
     o_lo, o_hi = readout_range(ro, tdata, object_owners(ds, tdata))
     return VLA(cfg, bb.d, s_lo, s_hi, a_lo, a_hi, ro, o_lo, o_hi)
 
 
-def object_readout(backbone, bb, n_views: int) -> ObjectReadout:
+def object_readout(backbone, bb, n_views: int, wrist: bool = False) -> ObjectReadout:
     """The grounding head saved next to a native backbone (`pretrain-backbone --objective
     grounding`) as a frozen readout of the backbone's image tokens, relative to the TCP (the
-    first three state dimensions, as in rsclviz datasets)."""
+    first three state dimensions, as in rsclviz datasets); with `wrist`, refined by the wrist
+    head saved beside it (`rsclviz.model.wrist`; the TCP's 6D rotation in state dimensions 3-8)."""
     from rsclviz.sim.annotated import LABELS   # lazy: rsclviz.sim loads mujoco
 
     path = Path(backbone) / HEAD if backbone is not None else None
@@ -304,10 +307,33 @@ def object_readout(backbone, bb, n_views: int) -> ObjectReadout:
     text_slice, _ = bb.layout(n_views)
     n = bb.num_tokens(n_views)
     tcp_dim = torch.cat([torch.arange(k) for _, _, k in LABELS])
+    wr = wrist_readout(backbone, bb, n_views) if wrist else None
     try:
-        return ObjectReadout.from_head(head.weight, head.bias, mean, scale, n, (text_slice[1], n), bb.d, tcp_dim)
+        return ObjectReadout.from_head(head.weight, head.bias, mean, scale, n, (text_slice[1], n), bb.d, tcp_dim, wr)
     except ValueError as e:
         raise RsclvizError(f"{path}: {e} (a head from another backbone?)") from None
+
+
+def wrist_readout(backbone, bb, n_views: int) -> WristReadout:
+    """The wrist head saved next to a native backbone pre-trained with located keypoints and a
+    wrist camera (`rsclviz.train.wrist_head`), on the wrist view's tokens."""
+    path = Path(backbone) / WRIST_HEAD
+    if not path.is_file():
+        raise RsclvizError(f"perceived_wrist needs {path} (`rsclviz pretrain-backbone --objective grounding "
+                           f"--keypoints 4 --locate 1` with a wrist camera writes it)")
+    head, meta = load_wrist_head(path)
+    if meta.get("backbone_sha256") and meta["backbone_sha256"] != bb.fingerprint:
+        raise RsclvizError(f"{path}: this wrist head was fitted on other backbone weights than {backbone}")
+    view = meta.get("view", "wrist")
+    if view not in bb.cameras:
+        raise RsclvizError(f"{path}: fitted on the {view!r} view, which {backbone} does not have")
+    _, slices = bb.layout(n_views)
+    kp = bb.encoder.kp_token
+    try:
+        return WristReadout.from_head(head, kp.weight, kp.bias, slices[bb.cameras.index(view)],
+                                      bb.num_tokens(n_views), bb.d)
+    except ValueError as e:
+        raise RsclvizError(f"{path}: {e} (a wrist head from another backbone?)") from None
 
 
 def object_owners(ds, tdata: TrainData) -> np.ndarray:
