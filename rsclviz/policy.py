@@ -91,6 +91,10 @@ def load_policy(path: str | os.PathLike, backbone: str | os.PathLike | None = No
     if cfg.perceived_objects != (vla.readout is not None):   # config and weights must agree
         raise RsclvizError(f"{p / CONFIG}: perceived_objects is {cfg.perceived_objects} but the model "
                            f"{'has no' if vla.readout is None else 'has an'} object readout")
+    has_wrist = vla.readout is not None and vla.readout.wrist is not None
+    if cfg.perceived_wrist != has_wrist:
+        raise RsclvizError(f"{p / CONFIG}: perceived_wrist is {cfg.perceived_wrist} but the model "
+                           f"{'has a' if has_wrist else 'has no'} wrist readout")
     if backbone is None:
         run = p if (p / "checkpoints").is_dir() or (p / "backbone").is_dir() else p.parent.parent
         local = run / "backbone"

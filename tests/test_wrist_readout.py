@@ -227,6 +227,13 @@ def test_a_perceived_wrist_model_trains_reloads_and_refuses_a_backbone_without_t
         obj = pol.vla.readout.objects()
         head_rel = pol.vla.readout.positions(tokens) - st[:, pol.vla.readout.tcp_dim]
         torch.testing.assert_close(rel, head_rel + w[:, obj] * (near[:, obj, pol.vla.readout.tcp_dim] - head_rel))
+        # a config that disowns the weights' wrist part is refused
+        cpath = tmp_path / "run" / "config.json"
+        info = json.loads(cpath.read_text())
+        info["config"]["perceived_wrist"] = False
+        cpath.write_text(json.dumps(info))
+        with pytest.raises(RsclvizError, match="perceived_wrist is False but the model has a wrist readout"):
+            load_policy(tmp_path / "run")
     finally:
         (bb_dir / WRIST_HEAD).unlink()
 
