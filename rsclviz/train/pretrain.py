@@ -522,7 +522,8 @@ def _fit_wrist(model: Backbone, as_input, fr, tr: np.ndarray, vi: np.ndarray,
                cfg: BackboneConfig) -> tuple[dict[str, torch.Tensor] | None, dict[str, Any]]:
     """With located keypoints and a wrist camera: the wrist head (`rsclviz.train.wrist_head`) fitted
     on the training scenes' frames, and its held-out report (camera-frame RMSE in cm per object
-    where the object is in view; visibility accuracy). (None, {"wrist_head": why not}) otherwise."""
+    where the object is in view; visibility accuracy). (None, {}) without located keypoints or a
+    wrist camera; (None, {"wrist_head": why not}) when too few frames show an object in and out of view."""
     from rsclviz.sim.annotated import label_slices
     from rsclviz.sim.arm import wrist_camera_mount
 
