@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rsclviz.sim.geometry import fmt, look_at_xyaxes
+from rsclviz.sim.geometry import fmt, look_at_axes, look_at_xyaxes
 
 TABLE_Z = 0.75  # height of the table top (world z of the surface the robot stands on)
 N_ARM = 7
@@ -141,11 +141,7 @@ def arm_actuators_xml() -> str:
 def wrist_camera_mount() -> tuple[np.ndarray, np.ndarray, float]:
     """The wrist camera's fixed mount: (its axes in the TCP frame [3, 3] (columns x, y, z; it looks
     along -z), its position minus the TCP in the TCP frame [3] (m), tan of half its field of view)."""
-    fwd = WRIST_CAM_TARGET - WRIST_CAM_POS
-    fwd = fwd / np.linalg.norm(fwd)
-    x = np.cross(fwd, WRIST_CAM_UP)
-    x /= np.linalg.norm(x)
-    y = np.cross(x, fwd)
+    x, y = look_at_axes(WRIST_CAM_POS, WRIST_CAM_TARGET, WRIST_CAM_UP)
     return np.stack([x, y, np.cross(x, y)], 1), WRIST_CAM_POS - TCP_IN_HAND, float(np.tan(np.deg2rad(WRIST_CAM_FOVY) / 2))
 
 

@@ -73,16 +73,20 @@ def min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
-def look_at_xyaxes(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> str:
-    """MJCF `xyaxes` string for a camera at `pos` looking at `target` (MuJoCo cameras look
-    along their -z axis with +y up in the image)."""
+def look_at_axes(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Unit x and y axes [3] of a camera at `pos` looking at `target` (MuJoCo cameras look along
+    their -z axis with +y up in the image; z = x cross y)."""
     pos, target, up = (np.asarray(a, float) for a in (pos, target, up))
     fwd = target - pos
     fwd /= np.linalg.norm(fwd)
     x = np.cross(fwd, up)
     x /= np.linalg.norm(x)
-    y = np.cross(x, fwd)
-    return " ".join(f"{v:.6f}" for v in (*x, *y))
+    return x, np.cross(x, fwd)
+
+
+def look_at_xyaxes(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> str:
+    """MJCF `xyaxes` string of `look_at_axes`."""
+    return " ".join(f"{v:.6f}" for v in np.concatenate(look_at_axes(pos, target, up)))
 
 
 def fmt(v) -> str:
