@@ -51,7 +51,7 @@ PRESETS = ("quick", "paper")
 # The backbone's pre-training options a `--backbone-config` TOML may set (pretrain_backbone's
 # keyword arguments; objective and positives have their own options, cameras come from the data).
 BACKBONE_SETTINGS = ("steps", "batch_size", "seed", "scenes", "coords", "jitter", "detect",
-                     "keypoints", "locate", "fuse", "image_size", "own_arm")
+                     "keypoints", "locate", "fuse", "image_size", "own_arm", "own_noise")
 # The models a seed trains, by RS-CL reduction: kind (run and bundle names), report row, the
 # TrainConfig fields the pipeline sets. "mean" averages L_RS-CL over the anchors (the trainer's
 # default), "sum" sums it as the paper's equation is written (batch_size times stronger).

@@ -323,3 +323,36 @@ def test_own_arm_scenes_show_the_arm_of_the_expert_rollout_in_their_own_layout()
             d = np.abs(ref[:, 2] - frame[2]).reshape(len(ref), -1).max(1)     # wrist view
             assert d.min() < 1e-3, (task, d.min())
         assert np.all(np.isin(a.labels[a.episode == k], labels))   # labels from the rollout's frames
+
+
+def test_own_noise_moves_half_of_the_own_arm_frames_off_the_rollout_and_keeps_the_labels():
+    from rsclviz.sim.annotated import TASKS, object_points
+    from rsclviz.sim.scene_view import SceneView
+
+    from rsclviz.model.backbone import BackboneConfig
+
+    with pytest.raises(RsclvizError, match=r"own_noise must be in \[0, 1\] rad"):
+        annotated_frames(1, own_arm=1.0, own_noise=-0.1)
+    with pytest.raises(RsclvizError, match="backbone config: own_noise must be <= 1"):
+        BackboneConfig.for_size("tiny", objective="grounding", own_noise=1.5)
+    kw = dict(image_size=16, per_scene=8, per_view=1, bank_rollouts=1, workers=1, own_arm=1.0)
+    a = annotated_frames(3, own_noise=0.05, **kw)
+    b = annotated_frames(3, **kw)
+    assert np.array_equal(annotated_frames(3, own_noise=0.0, **kw).images, b.images)   # 0: as before
+    assert np.array_equal(a.labels, b.labels) and np.array_equal(a.mask, b.mask)     # objects unmoved
+    seeds = np.random.SeedSequence([0, 0x6A0D]).generate_state(3, np.uint32)
+    off = []
+    for k, task in enumerate(TASKS):
+        traj = simulate(task, SEED_BASE + int(seeds[k]))
+        f = traj.features
+        env = f["observation.environment_state"].astype(np.float64)
+        labels, _ = object_labels(task, traj.layout, env.astype(np.float32))
+        view = SceneView(task, traj.layout, int(a.family[8 * k]), 0, image_size=16)
+        try:
+            ref = view.project_trajectory(f["observation.joints"].astype(np.float64), env, object_points(labels))
+        finally:
+            view.close()
+        for frame in a.pixels[a.episode == k]:   # wrist view: on the rollout, or moved off it
+            off.append(np.abs(ref[:, 2] - frame[2]).reshape(len(ref), -1).max(1).min() > 1e-3)
+    assert 0 < sum(off) < len(off)   # some frames moved, some on the expert's path
+    assert not np.array_equal(a.images, b.images)

@@ -42,6 +42,8 @@ def pretrain_backbone_cmd(
                                                            "(default: the size's, 64 for small)")] = None,
     own_arm: Annotated[float, typer.Option(help="grounding: fraction of annotated scenes showing the arm of an "
                                                 "expert rollout in their own layout (0..1)")] = 0.0,
+    own_noise: Annotated[float, typer.Option(help="grounding: half of the own-arm frames with each arm joint moved "
+                                                  "within +-OWN_NOISE rad (0..1)")] = 0.0,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> None:
     """Pre-train the frozen backbone without robot states or actions (SimCLR or grounding)."""
@@ -55,6 +57,7 @@ def pretrain_backbone_cmd(
                                 threads=threads, objective=objective, scenes=scenes, workers=workers,
                                 coords=coords, jitter=jitter, positives=positives, detect=detect,
                                 keypoints=keypoints, locate=locate, fuse=fuse, image_size=image_size, own_arm=own_arm,
+                                own_noise=own_noise,
                                 progress=progress)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"wrote {out}")

@@ -69,6 +69,8 @@ class BackboneConfig:
     jitter: float = 0.0         # grounding: photometric jitter strength (0: off; positions kept)
     own_arm: float = 0.0        # grounding: fraction of annotated scenes showing the arm of an expert
                                 # rollout in their own layout (at and over its object), not bank poses
+    own_noise: float = 0.0      # grounding: half of those frames with each arm joint moved within
+                                # +-own_noise rad (the gripper near, not only on, the expert's path)
     detect: float = 0.0         # grounding: weight of the per-view detection term (0: off): each
                                 # image token scores how near its cell each object appears
     fuse: bool = False          # one more token after the views: an MLP over every view's keypoints
@@ -123,6 +125,7 @@ class BackboneConfig:
         check_int("scenes", self.scenes, 1, 1_000_000, w)
         check_number("jitter", self.jitter, 0, 2, where=w)
         check_number("own_arm", self.own_arm, 0, 1, where=w)
+        check_number("own_noise", self.own_noise, 0, 1, where=w)
         check_number("detect", self.detect, 0, 100, where=w)
         check_number("locate", self.locate, 0, 100, where=w)
         check_bool("fuse", self.fuse, w)

@@ -184,12 +184,13 @@ def _own_poses(task: str, seed: int, n: int, rng: np.random.Generator) -> tuple[
             f["observation.environment_state"][t].astype(np.float64))
 
 
-def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, int, tuple[str, ...], float]):
+def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, int, tuple[str, ...], float, float]):
     """Frames of each scene: its own layout (objects at their initial pose unless a bank pose has
     moved them), the arm from random bank poses of its task, half of them perturbed, or, for a
-    fraction `own_arm` of the scenes, from the expert's rollout in that layout (`_own_poses`).
-    Consecutive scenes of one task, family and variant share a render model (`SceneView.relayout`)."""
-    scenes, bank, per_scene, arm_noise, image_size, cameras, own_arm = job
+    fraction `own_arm` of the scenes, from the expert's rollout in that layout (`_own_poses`), half
+    of those frames with the arm's joints moved by up to `own_noise` rad each. Consecutive scenes
+    of one task, family and variant share a render model (`SceneView.relayout`)."""
+    scenes, bank, per_scene, arm_noise, image_size, cameras, own_arm, own_noise = job
     out = []
     view, key = None, None
     try:
@@ -212,6 +213,9 @@ def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, 
             own_rng = np.random.default_rng([sc.seed, 0x0A4])   # its own stream: own_arm 0 draws as before
             if own_arm > 0 and own_rng.random() < own_arm:
                 joints, env_state = _own_poses(sc.task, sc.seed, per_scene, own_rng)
+                if own_noise > 0:   # drawn only then: own_noise 0 renders exactly as before
+                    moved = own_rng.random(per_scene) < 0.5
+                    joints[moved, :arm.N_ARM] += own_rng.uniform(-1, 1, (int(moved.sum()), arm.N_ARM)) * own_noise
             ims = view.render_trajectory(joints, env_state)
             labels, mask = object_labels(sc.task, layout, env_state.astype(np.float32))
             pix = view.project_trajectory(joints, env_state, object_points(labels))
@@ -225,7 +229,7 @@ def _render_scenes(job: tuple[list[_Scene], dict[str, list[_Pose]], int, float, 
 def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_size: int = 96,
                      tasks: Sequence[str] = TASKS, families: Sequence[int] = tuple(range(N_FAMILIES)),
                      per_scene: int = 4, per_view: int = 4, bank_rollouts: int = 24, arm_noise: float = 0.35,
-                     seed: int = 0, workers: int = 2, own_arm: float = 0.0) -> AnnotatedFrames:
+                     seed: int = 0, workers: int = 2, own_arm: float = 0.0, own_noise: float = 0.0) -> AnnotatedFrames:
     """`per_scene` frames of each of `n_scenes` scenes (tasks and families round-robin, a layout
     and scene variant each). Diversity of object positions is what a position read-out needs
     (measured: 400 rollouts x every 6th frame left the reach target at the mean's error), and a
@@ -235,9 +239,13 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
     opened door). Blocks of `per_view` consecutive scenes share task, family and scene variant, so
     one compiled render model draws them all (compiling costs ~10 frames' rendering). `own_arm`:
     the fraction of scenes whose arm comes from an expert rollout in their own layout instead
-    (each costs one rollout, ~0.2 s). Deterministic in the arguments (not in `workers`)."""
+    (each costs one rollout, ~0.2 s); `own_noise` (rad): half of those frames with each arm joint
+    moved uniformly within +-own_noise (render only), so that the gripper is also seen near, not
+    only exactly on, the expert's path (a policy's own approach is off it). Deterministic in the arguments (not in `workers`)."""
     if not 0 <= own_arm <= 1:
         raise RsclvizError(f"annotated frames: own_arm must be in [0, 1], got {own_arm}")
+    if not 0 <= own_noise <= 1:
+        raise RsclvizError(f"annotated frames: own_noise must be in [0, 1] rad, got {own_noise}")
     if n_scenes < 1 or per_scene < 1 or per_view < 1 or bank_rollouts < 1 or image_size < 8 or arm_noise < 0 or workers < 1:
         raise RsclvizError(f"annotated frames: need n_scenes, per_scene, bank_rollouts, workers >= 1, "
                            f"image_size >= 8, arm_noise >= 0 (got {n_scenes}, {per_scene}, {bank_rollouts}, "
@@ -254,7 +262,7 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
     size = per_view * max(1, min(50 // per_view, -(-n_scenes // (4 * workers * per_view))))  # whole blocks
     chunks = [scenes[i:i + size] for i in range(0, n_scenes, size)]
     jobs = [(c, {t: bank[t] for t in {sc.task for sc in c}}, per_scene, float(arm_noise), int(image_size),
-             tuple(cameras), float(own_arm)) for c in chunks]
+             tuple(cameras), float(own_arm), float(own_noise)) for c in chunks]
     if workers == 1 or len(jobs) == 1:
         parts = [r for j in jobs for r in _render_scenes(j)]
     else:

@@ -61,7 +61,7 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
                       scenes: int | None = None, workers: int = 2, coords: bool = False,
                       jitter: float = 0.0, positives: str | None = None, detect: float = 0.0,
                       keypoints: int = 0, locate: float = 0.0, fuse: bool = False,
-                      image_size: int | None = None, own_arm: float = 0.0) -> dict[str, Any]:
+                      image_size: int | None = None, own_arm: float = 0.0, own_noise: float = 0.0) -> dict[str, Any]:
     """Pre-train a backbone for the dataset's cameras and save it to `out`; returns a summary.
 
     simclr: on the dataset's frames, held in memory as uint8: every `frame_stride`-th frame of
@@ -79,12 +79,14 @@ def pretrain_backbone(data: str | os.PathLike, out: str | os.PathLike, size: str
     (`BackboneConfig.fuse`); `image_size`: the square size frames are resized to (default: the
     size's preset, 64 for small; the keypoint maps are half of it); `own_arm`: grounding's fraction
     of annotated scenes drawn with the arm of an expert rollout in their own layout
-    (`BackboneConfig.own_arm`)."""
+    (`BackboneConfig.own_arm`); `own_noise`: half of those frames with the arm's joints moved
+    (`BackboneConfig.own_noise`)."""
 
     if objective not in OBJECTIVES:
         raise RsclvizError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     kw: dict[str, Any] = {"seed": seed, "objective": objective, "coords": coords, "jitter": jitter,
-                          "detect": detect, "keypoints": keypoints, "locate": locate, "fuse": fuse, "own_arm": own_arm}
+                          "detect": detect, "keypoints": keypoints, "locate": locate, "fuse": fuse, "own_arm": own_arm,
+                          "own_noise": own_noise}
     if steps is not None:
         kw["steps"] = steps
     if batch_size is not None:
@@ -415,7 +417,8 @@ def _pretrain_grounding(ds, cfg: BackboneConfig, out, seed: int, progress: bool,
         raise RsclvizError(f"{ds.root}: grounding renders square views of one resolution; cameras have {sorted(res)}")
     t_render = time.perf_counter()
     fr = annotated_frames(cfg.scenes, cameras=cfg.cameras, image_size=int(next(iter(res))[0]),
-                          tasks=tasks, families=fams, seed=seed, workers=workers, own_arm=cfg.own_arm)
+                          tasks=tasks, families=fams, seed=seed, workers=workers, own_arm=cfg.own_arm,
+                          own_noise=cfg.own_noise)
     t_render = time.perf_counter() - t_render
     n, v = fr.images.shape[:2]
     # views resized once and kept as uint8 at the backbone's resolution (a quarter of float16's bytes)
