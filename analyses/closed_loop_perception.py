@@ -19,11 +19,15 @@ Reports, in cm, split by the episode's outcome:
 in place of the head's estimates (the other objects' estimates, unused by the task, stay the
 head's, as in training with `perceived_training = "truth"`); the tokens, state, noise and episodes
 are unchanged, so its successes against `--feed head`'s split the failures into the head's and
-the decoder's. The table still compares the head with the truth at each re-plan.
+the decoder's. The table still compares the head with the truth at each re-plan. With
+`--truth-bias B --truth-noise N` (cm) the fed truth is off by a Gaussian offset of B cm per
+coordinate, fixed for the episode, plus N cm drawn afresh at every re-plan (`truth_errors`): how
+precise perception must be for this decoder, with errors that persist as a biased estimate's do
+or that average out.
 
 Usage:
     python analyses/closed_loop_perception.py --checkpoint RUN --task reach [--episodes 100]
-        [--seed 0] [--feed head|truth] [--out analyses/out]
+        [--seed 0] [--execute 16] [--feed head|truth [--truth-bias CM] [--truth-noise CM]] [--out analyses/out]
 """
 
 from __future__ import annotations
@@ -98,11 +102,25 @@ def owners_mask(task: str) -> np.ndarray:
     return label_mask(task) > 0
 
 
-def truth_fed_policy(pol, owners: np.ndarray, seed: int, execute: int = 16):
+def truth_errors(keys: list, dim: int, bias: float, noise: float, seed: int = 0) -> np.ndarray:
+    """Offsets [B, dim] (m) added to the fed truth at re-plans `keys` [(episode seed, call)]: a
+    N(0, bias^2) draw per episode and coordinate, the same at every call of the episode, plus a
+    N(0, noise^2) draw per call; deterministic in (seed, episode, call), zero when both are 0."""
+    out = np.zeros((len(keys), dim))
+    for j, (episode, call) in enumerate(keys):
+        if bias > 0:
+            out[j] += np.random.default_rng([seed, int(episode), 0xB1A5]).normal(0.0, bias, dim)
+        if noise > 0:
+            out[j] += np.random.default_rng([seed, int(episode), int(call), 0x0015]).normal(0.0, noise, dim)
+    return out
+
+
+def truth_fed_policy(pol, owners: np.ndarray, seed: int, execute: int = 16, bias: float = 0.0,
+                     noise: float = 0.0):
     """A BatchPolicy running the loaded perceived-objects policy `pol` as
     `rsclviz.evaluate.checkpoint_policy` does, except that the decoder reads the observation's
     true `objects` (objects - TCP, the readout's coding) where `owners` [L] is True, and the
-    head's estimates elsewhere."""
+    head's estimates elsewhere; `bias`, `noise` (m): `truth_errors` added to the truth."""
     import torch
 
     from rsclviz.evaluate import loaded_policy
@@ -111,7 +129,8 @@ def truth_fed_policy(pol, owners: np.ndarray, seed: int, execute: int = 16):
     method = type(vla).decoder_state
 
     def fed(images, obs, texts, keys):
-        truth = torch.as_tensor(np.stack([o["objects"] for o in obs]), dtype=torch.float32)
+        truth = np.stack([o["objects"] for o in obs]).astype(np.float64)
+        truth = torch.as_tensor(truth + truth_errors(keys, truth.shape[1], bias, noise, seed), dtype=torch.float32)
         own = torch.as_tensor(np.broadcast_to(owners, truth.shape).copy())
         # an instance attribute shadows the method for this call only (VLA.predict calls
         # self.decoder_state(tokens, state, owners=...): the task's owners, the same as `own`
@@ -125,9 +144,11 @@ def truth_fed_policy(pol, owners: np.ndarray, seed: int, execute: int = 16):
     return fed
 
 
-def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, feed: str = "head"):
+def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, feed: str = "head",
+                 execute: int = 16, bias: float = 0.0, noise: float = 0.0):
     """Closed-loop rollouts recording the readout at every re-plan -> (results, calls); with
-    feed "truth" the decoder reads the task's true objects (`truth_fed_policy`)."""
+    feed "truth" the decoder reads the task's true objects (`truth_fed_policy`, off by `bias`
+    and `noise` m)."""
     import torch
 
     from rsclviz.evaluate import eval_episodes, loaded_policy
@@ -137,7 +158,8 @@ def run_episodes(checkpoint: Path, task: str, episodes: int, seed: int, feed: st
     pol = load_policy(checkpoint)
     if pol.vla.readout is None:
         raise RsclvizError(f"{checkpoint}: not a perceived_objects model (no object readout)")
-    act = truth_fed_policy(pol, owners_mask(task), seed) if feed == "truth" else loaded_policy(pol, 16, seed)
+    act = (truth_fed_policy(pol, owners_mask(task), seed, execute, bias, noise) if feed == "truth"
+           else loaded_policy(pol, execute, seed))
     cams = list(pol.backbone.cameras)
     calls: list[dict] = []
     index = {s.seed: s.index for s in eval_episodes(task, episodes, (0, 1, 2, 3), seed)}
@@ -168,10 +190,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed (as `rsclviz evaluate --seed`)")
     ap.add_argument("--feed", default="head", choices=("head", "truth"),
                     help="what the decoder reads for the task's objects: the head's estimates, or the simulator's truth")
-    ap.add_argument("--name", default=None, help="output file stem (default closed_loop_perception_TASK[_truth])")
+    ap.add_argument("--execute", type=int, default=16, help="actions executed per re-plan (as `rsclviz evaluate --execute`)")
+    ap.add_argument("--truth-bias", type=float, default=0.0, help="with --feed truth: per-episode offset, cm (see above)")
+    ap.add_argument("--truth-noise", type=float, default=0.0, help="with --feed truth: per-re-plan noise, cm (see above)")
+    ap.add_argument("--name", default=None, help="output file stem (default closed_loop_perception_TASK[_truth[_bB_nN]])")
     args = ap.parse_args()
+    if (args.truth_bias or args.truth_noise) and args.feed != "truth":
+        ap.error("--truth-bias / --truth-noise perturb the fed truth: they need --feed truth")
+    if args.truth_bias < 0 or args.truth_noise < 0 or args.execute < 1:
+        ap.error("--truth-bias and --truth-noise must be >= 0 and --execute >= 1")
     torch.set_num_threads(2)
-    results, calls = run_episodes(args.checkpoint, args.task, args.episodes, args.seed, args.feed)
+    results, calls = run_episodes(args.checkpoint, args.task, args.episodes, args.seed, args.feed, args.execute,
+                                  args.truth_bias / 100, args.truth_noise / 100)
     success = {r["index"]: bool(r["success"]) for r in results}
     slices = task_slices(args.task)
     tab = calls_table(calls, slices)
@@ -180,15 +210,19 @@ def main() -> None:
     rows = [r for name in slices for r in summary_rows(tab, success, name)]
     dist = [r for name in slices for r in distance_rows(tab, name)]
     n_ok = sum(success.values())
-    stem = args.name or f"closed_loop_perception_{args.task}" + ("_truth" if args.feed == "truth" else "")
+    stem = args.name or (f"closed_loop_perception_{args.task}" + ("_truth" if args.feed == "truth" else "")
+                         + (f"_b{args.truth_bias:g}_n{args.truth_noise:g}" if args.truth_bias or args.truth_noise else ""))
     notes = [f"checkpoint {args.checkpoint}, task {args.task}, {len(results)} evaluation episodes of seed "
-             f"{args.seed}, decoder fed the {'simulator' if args.feed == 'truth' else 'head'}'s objects, "
+             f"{args.seed}, E = {args.execute}, decoder fed the {'simulator' if args.feed == 'truth' else 'head'}'s objects"
+             + (f" off by {args.truth_bias:g} cm per episode and {args.truth_noise:g} cm per re-plan"
+                if args.truth_bias or args.truth_noise else "") + ", "
              f"{n_ok} successes; medians over episodes; errors in cm (place target x-y)",
              "error by true TCP-object distance (cm), over all re-plans: "
              + "; ".join(f"{r[0]} {r[1]}: n {r[2]}, RMSE {r[3]}, median {r[4]}" for r in dist)]
     write_markdown(args.out / f"{stem}.md", f"Closed-loop head error, {args.task}", head, rows, notes)
     write_json(args.out / f"{stem}.json", {
         "checkpoint": str(args.checkpoint), "task": args.task, "seed": args.seed, "feed": args.feed,
+        "execute": args.execute, "truth_bias_cm": args.truth_bias, "truth_noise_cm": args.truth_noise,
         "success": {str(k): v for k, v in success.items()},
         "calls": {k: v.tolist() for k, v in tab.items()},
         "perceived": [c["perceived"].tolist() for c in calls], "true": [c["true"].tolist() for c in calls]})

@@ -38,3 +38,20 @@ def test_known_offsets_split_by_outcome_and_distance():
     rows = {r[1]: r for r in distance_rows(tab, "target")}
     assert rows["0-3"][2] == "1" and rows["3-6"][2] == "1" and rows["20-inf"][2] == "2"
     assert rows["20-inf"][3] == f"{np.sqrt((1 + 16) / 2):.2f}"
+
+
+def test_truth_errors_persist_per_episode_or_are_fresh_per_replan():
+    from closed_loop_perception import truth_errors
+
+    keys = [(e, c) for e in range(400) for c in range(3)]
+    assert not truth_errors(keys, 3, 0.0, 0.0).any()
+    b = truth_errors(keys, 3, 0.01, 0.0).reshape(400, 3, 3)
+    assert np.allclose(b, b[:, :1])                                   # one offset per episode
+    assert abs(b[:, 0].std() - 0.01) < 0.001 and abs(b[:, 0].mean()) < 0.0015
+    n = truth_errors(keys, 3, 0.0, 0.01).reshape(400, 3, 3)
+    assert not np.allclose(n[:, 0], n[:, 1])                          # afresh at each re-plan
+    assert abs(n.std() - 0.01) < 0.001
+    np.testing.assert_array_equal(truth_errors(keys[5:7], 3, 0.01, 0.01), truth_errors(keys, 3, 0.01, 0.01)[5:7])
+    both = truth_errors(keys, 3, 0.01, 0.01)
+    np.testing.assert_allclose(both, b.reshape(-1, 3) + n.reshape(-1, 3))   # the two parts add
+    assert not np.allclose(truth_errors(keys, 3, 0.01, 0.0, seed=1), b.reshape(-1, 3))
