@@ -241,7 +241,8 @@ def annotated_frames(n_scenes: int, *, cameras: Sequence[str] = CAMERAS, image_s
     the fraction of scenes whose arm comes from an expert rollout in their own layout instead
     (each costs one rollout, ~0.2 s); `own_noise` (rad): half of those frames with each arm joint
     moved uniformly within +-own_noise (render only), so that the gripper is also seen near, not
-    only exactly on, the expert's path (a policy's own approach is off it). Deterministic in the arguments (not in `workers`)."""
+    only exactly on, the expert's path (a policy's own approach is off it). Deterministic in the
+    arguments (not in `workers`)."""
     if not 0 <= own_arm <= 1:
         raise RsclvizError(f"annotated frames: own_arm must be in [0, 1], got {own_arm}")
     if not 0 <= own_noise <= 1:
