@@ -287,10 +287,27 @@ def test_image_size_is_a_pretraining_option_the_saved_backbone_keeps(tmp_path):
     assert logits.shape[-2:] == (24, 24) and tok.shape[1] == len(bb.cameras) * bb.cfg.tokens_per_view()
 
 
-def test_own_arm_scenes_show_the_arm_of_the_expert_rollout_in_their_own_layout():
-    from rsclviz.sim.annotated import TASKS, object_points
-    from rsclviz.sim.env import layout_rng
+def _rollout_projections(task: str, seed: int, family: int):
+    """(rollout, its frames' object labels, every frame's object pixels through a fresh 16-pixel
+    view [T, V, P, 3]) of the expert's rollout from `seed`: independent of annotated_frames."""
+    from rsclviz.sim.annotated import object_points
     from rsclviz.sim.scene_view import SceneView
+
+    traj = simulate(task, seed)
+    f = traj.features
+    env = f["observation.environment_state"].astype(np.float64)
+    labels, _ = object_labels(task, traj.layout, env.astype(np.float32))
+    view = SceneView(task, traj.layout, family, 0, image_size=16)
+    try:
+        ref = view.project_trajectory(f["observation.joints"].astype(np.float64), env, object_points(labels))
+    finally:
+        view.close()
+    return traj, labels, ref
+
+
+def test_own_arm_scenes_show_the_arm_of_the_expert_rollout_in_their_own_layout():
+    from rsclviz.sim.annotated import TASKS
+    from rsclviz.sim.env import layout_rng
     from rsclviz.sim.tasks import get_task
 
     from rsclviz.model.backbone import BackboneConfig
@@ -305,19 +322,11 @@ def test_own_arm_scenes_show_the_arm_of_the_expert_rollout_in_their_own_layout()
     seeds = np.random.SeedSequence([0, 0x6A0D]).generate_state(3, np.uint32)
     for k, task in enumerate(TASKS):
         seed = SEED_BASE + int(seeds[k])
-        traj = simulate(task, seed)
-        # the rollout's layout is the one the scene draws (both from layout_rng(task, seed))
-        assert traj.layout == get_task(task).sample_layout(layout_rng(task, seed))
         # independently: every frame of the rollout projected through a fresh view; each annotated
         # frame's wrist-view object pixels are those of one rollout frame (the arm moves the wrist camera)
-        f = traj.features
-        env = f["observation.environment_state"].astype(np.float64)
-        labels, _ = object_labels(task, traj.layout, env.astype(np.float32))
-        view = SceneView(task, traj.layout, int(a.family[3 * k]), 0, image_size=16)
-        try:
-            ref = view.project_trajectory(f["observation.joints"].astype(np.float64), env, object_points(labels))
-        finally:
-            view.close()
+        traj, labels, ref = _rollout_projections(task, seed, int(a.family[3 * k]))
+        # the rollout's layout is the one the scene draws (both from layout_rng(task, seed))
+        assert traj.layout == get_task(task).sample_layout(layout_rng(task, seed))
         got = a.pixels[a.episode == k]
         for frame in got:
             d = np.abs(ref[:, 2] - frame[2]).reshape(len(ref), -1).max(1)     # wrist view
@@ -326,8 +335,7 @@ def test_own_arm_scenes_show_the_arm_of_the_expert_rollout_in_their_own_layout()
 
 
 def test_own_noise_moves_half_of_the_own_arm_frames_off_the_rollout_and_keeps_the_labels():
-    from rsclviz.sim.annotated import TASKS, object_points
-    from rsclviz.sim.scene_view import SceneView
+    from rsclviz.sim.annotated import TASKS
 
     from rsclviz.model.backbone import BackboneConfig
 
@@ -343,15 +351,7 @@ def test_own_noise_moves_half_of_the_own_arm_frames_off_the_rollout_and_keeps_th
     seeds = np.random.SeedSequence([0, 0x6A0D]).generate_state(3, np.uint32)
     off = []
     for k, task in enumerate(TASKS):
-        traj = simulate(task, SEED_BASE + int(seeds[k]))
-        f = traj.features
-        env = f["observation.environment_state"].astype(np.float64)
-        labels, _ = object_labels(task, traj.layout, env.astype(np.float32))
-        view = SceneView(task, traj.layout, int(a.family[8 * k]), 0, image_size=16)
-        try:
-            ref = view.project_trajectory(f["observation.joints"].astype(np.float64), env, object_points(labels))
-        finally:
-            view.close()
+        _, _, ref = _rollout_projections(task, SEED_BASE + int(seeds[k]), int(a.family[8 * k]))
         for frame in a.pixels[a.episode == k]:   # wrist view: on the rollout, or moved off it
             off.append(np.abs(ref[:, 2] - frame[2]).reshape(len(ref), -1).max(1).min() > 1e-3)
     assert 0 < sum(off) < len(off)   # some frames moved, some on the expert's path
