@@ -82,3 +82,28 @@ def test_accuracy_bars_of_a_seed_aggregate_are_the_sd_not_the_first_seeds_interv
     paths = measures_figure(report, tmp_path / "measures")
     assert sorted(p.suffix for p in paths) == [".pdf", ".png"]
     assert all(p.stat().st_size > 0 for p in paths)
+
+
+def test_long_panel_titles_are_wrapped_and_do_not_run_into_each_other():
+    # Bug: analyze --name "action-only, truth-trained, wrist, seed 0" drew titles across the
+    # neighbouring panels' (one line each, wider than the 2.6 in panel).
+    import matplotlib.pyplot as plt
+
+    from rsclviz.viz.figures import STYLE, Panel, trajectory_axes
+
+    rng = np.random.default_rng(0)
+    names = ["pre-trained backbone", "action-only, truth-trained, wrist, seed 0",
+             "RS-CL (mean), truth-trained, wrist, seed 0", "ground-truth proprioceptive state"]
+    panels = [Panel(n, rng.normal(size=(20, 2)), np.linspace(0, 1, 20), np.repeat(np.arange(4), 5))
+              for n in names]
+    with plt.rc_context(STYLE):
+        fig, axes = trajectory_axes(panels)
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        boxes = [ax.title.get_window_extent(renderer) for ax in axes[0]]
+        texts = [ax.title.get_text() for ax in axes[0]]
+        plt.close(fig)
+    assert texts[0] == names[0]                      # a short title stays on one line
+    assert "\n" in texts[1] and texts[1].replace("\n", " ") == names[1]
+    for left, right in zip(boxes, boxes[1:]):
+        assert left.x1 < right.x0, (left, right)

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import os
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,38 +92,52 @@ def _episode_lines(ax, xy: np.ndarray, episode: np.ndarray) -> None:
     ax.add_collection(LineCollection(segs, colors="0.6", linewidths=0.4, alpha=0.6, zorder=1))
 
 
+# A panel is 2.6 in wide; at the 9 pt title size about 30 characters fit on one line. Longer
+# titles (analyze --name "action-only, truth-trained, wrist, seed 0") are wrapped, not left to
+# run into the neighbouring panel's.
+TITLE_CHARS = 30
+
+
+def trajectory_axes(panels: list[Panel], color_by: str = "progress", method: str = "t-SNE"):
+    """The figure of `trajectory_figure`, not yet saved (the caller closes it)."""
+    import matplotlib.pyplot as plt
+
+    if color_by not in ("progress", "scene"):
+        raise ValueError("color_by must be 'progress' or 'scene'")
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(2.6 * n + 0.6, 2.7), squeeze=False)
+    sc = None
+    for ax, p in zip(axes[0], panels):
+        _episode_lines(ax, p.xy, p.episode)
+        if color_by == "progress" or p.scene is None:
+            sc = ax.scatter(p.xy[:, 0], p.xy[:, 1], c=p.progress, cmap="viridis", vmin=0, vmax=1,
+                            s=4, linewidths=0, zorder=2)
+        else:
+            names = np.unique(p.scene)
+            for i, name in enumerate(names):
+                m = p.scene == name
+                ax.scatter(p.xy[m, 0], p.xy[m, 1], s=4, linewidths=0, zorder=2,
+                           color=SCENE_COLORS[i % len(SCENE_COLORS)], label=str(name))
+            ax.legend(loc="best", markerscale=2.5, frameon=False, handletextpad=0.2)
+        ax.set_title(textwrap.fill(p.title, TITLE_CHARS, break_on_hyphens=False))
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_xlabel(f"{method} 1")
+        ax.set_ylabel(f"{method} 2")
+        ax.autoscale_view()
+    if sc is not None and color_by == "progress":
+        cb = fig.colorbar(sc, ax=axes[0].tolist(), fraction=0.025, pad=0.02)
+        cb.set_label("task progress")
+    return fig, axes
+
+
 def trajectory_figure(panels: list[Panel], path: str | os.PathLike, color_by: str = "progress",
                       method: str = "t-SNE") -> list[Path]:
     """Draw the panels side by side and write path.png and path.pdf."""
     import matplotlib.pyplot as plt
 
-    if color_by not in ("progress", "scene"):
-        raise ValueError("color_by must be 'progress' or 'scene'")
     with plt.rc_context(STYLE):
-        n = len(panels)
-        fig, axes = plt.subplots(1, n, figsize=(2.6 * n + 0.6, 2.7), squeeze=False)
-        sc = None
-        for ax, p in zip(axes[0], panels):
-            _episode_lines(ax, p.xy, p.episode)
-            if color_by == "progress" or p.scene is None:
-                sc = ax.scatter(p.xy[:, 0], p.xy[:, 1], c=p.progress, cmap="viridis", vmin=0, vmax=1,
-                                s=4, linewidths=0, zorder=2)
-            else:
-                names = np.unique(p.scene)
-                for i, name in enumerate(names):
-                    m = p.scene == name
-                    ax.scatter(p.xy[m, 0], p.xy[m, 1], s=4, linewidths=0, zorder=2,
-                               color=SCENE_COLORS[i % len(SCENE_COLORS)], label=str(name))
-                ax.legend(loc="best", markerscale=2.5, frameon=False, handletextpad=0.2)
-            ax.set_title(p.title)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            ax.set_xlabel(f"{method} 1")
-            ax.set_ylabel(f"{method} 2")
-            ax.autoscale_view()
-        if sc is not None and color_by == "progress":
-            cb = fig.colorbar(sc, ax=axes[0].tolist(), fraction=0.025, pad=0.02)
-            cb.set_label("task progress")
+        fig, _ = trajectory_axes(panels, color_by, method)
         paths = save_figure(fig, Path(path))
         plt.close(fig)
     return paths
