@@ -107,3 +107,45 @@ def test_long_panel_titles_are_wrapped_and_do_not_run_into_each_other():
     assert "\n" in texts[1] and texts[1].replace("\n", " ") == names[1]
     for left, right in zip(boxes, boxes[1:]):
         assert left.x1 < right.x0, (left, right)
+
+
+def test_figure_dependencies_find_umap_without_importing_it(tmp_path, monkeypatch):
+    # Bug: the check imported umap-learn, which compiles umap's and pynndescent's numba code
+    # (~2 min on a cold cache on 2 cores), before analyze looked at --out: a bad --out cost
+    # minutes, and CI paid the compile in tests that draw no UMAP at all.
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom rsclviz.viz.figures import require_figure_dependencies as r\n"
+            "r(('tsne', 'umap'))\nprint(sorted(m for m in ('umap', 'pynndescent', 'numba', 'openTSNE') "
+            "if m in sys.modules))")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["RSCLVIZ_CACHE"] = str(tmp_path / "cache")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split("\n")[0] == "['numba', 'openTSNE']"   # numba checked, umap only found
+
+
+def test_a_missing_figure_library_is_named_and_a_bad_out_comes_first(tmp_path, monkeypatch, capsys):
+    import sys
+
+    import pytest
+
+    from rsclviz.errors import RsclvizError
+    from rsclviz.viz.figures import require_figure_dependencies
+
+    monkeypatch.setitem(sys.modules, "pynndescent", None)     # None in sys.modules: not importable
+    with pytest.raises(RsclvizError, match=r"^umap figures need umap-learn, which cannot be imported "
+                                           r"here \(No module named 'pynndescent'\)"):
+        require_figure_dependencies(("umap",))
+    require_figure_dependencies(("tsne", "pca"))              # the others do not need it
+    b = Bundle(np.zeros((4, 2), np.float32), np.zeros((4, 2), np.float32), np.array([0, 0, 1, 1]),
+               np.array([0, 1, 0, 1]))
+    b.save(tmp_path / "b.npz")
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["analyze", str(tmp_path / "b.npz"), "--out", str(f)]) == 2
+    assert capsys.readouterr().err.strip() == f"rsclviz: error: {f}: the output directory exists and is not a directory"
+    assert main(["analyze", str(tmp_path / "b.npz"), "--out", str(tmp_path / "rep")]) == 2
+    assert "umap figures need umap-learn" in capsys.readouterr().err
+    assert not (tmp_path / "rep").exists()

@@ -112,15 +112,15 @@ def analyze(
     bad = [m for m in methods if m not in ("tsne", "umap", "pca")]
     if bad:
         raise RsclvizError(f"--projections: unknown method(s) {bad}; choose from tsne, umap, pca, none")
-    if figures:
-        from rsclviz.viz.figures import require_figure_dependencies
-
-        require_figure_dependencies(methods)  # a missing library fails before any work
     from rsclviz.io import check_output_dir, check_output_file
 
     check_output_dir(out)     # before any work: a bad --out never costs the computation
     for name in ("report.json", "report.md"):
         check_output_file(out / name)
+    if figures:
+        from rsclviz.viz.figures import require_figure_dependencies
+
+        require_figure_dependencies(methods)  # a missing library fails before any work
     refs = None if references is None else tuple(
         r.strip() for r in references.split(",") if r.strip() and r.strip() != "none")
     bundles = analysis_inputs(inputs, data=data, references=refs, stride=stride, progress=True,

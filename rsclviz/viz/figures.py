@@ -18,7 +18,7 @@ import numpy as np
 
 from rsclviz.errors import RsclvizError
 from rsclviz.io import atomic_path
-from rsclviz.viz.projection import project
+from rsclviz.viz.projection import project, use_numba_cache
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -53,15 +53,30 @@ FIGURE_MODULES = {"matplotlib": "matplotlib", "tsne": "openTSNE", "umap": "umap"
 
 
 def require_figure_dependencies(methods: tuple[str, ...]) -> None:
-    """Import what the figures will need now, so a missing library fails before any work or
-    output (RsclvizError naming the package and `figures=False`)."""
+    """Check now that the figures' libraries are there, so a missing one fails before any work
+    or output (RsclvizError naming the package and `figures=False`).
+
+    umap is found, not imported: importing umap-learn compiles pynndescent's and umap's numba
+    functions, ~2 min on a cold numba cache on a 2-core machine, which a run that fails later
+    for another reason (a bad --out) must not pay. numba itself is imported (under 1 s), which
+    catches the usual broken install, a numba too old for the installed numpy."""
     import importlib
+    import importlib.util
+    import sys
 
     wanted = ["matplotlib"] + [m for m in methods if m in FIGURE_MODULES]
     for key in wanted:
         module = FIGURE_MODULES[key]
         try:
-            importlib.import_module(module)
+            if key == "umap":
+                use_numba_cache()   # before numba's first import: it reads the directory then
+                for name in ("umap", "pynndescent"):
+                    if not (sys.modules[name] is not None if name in sys.modules
+                            else importlib.util.find_spec(name) is not None):
+                        raise ImportError(f"No module named {name!r}")
+                importlib.import_module("numba")
+            else:
+                importlib.import_module(module)
         except ImportError as e:
             pkg = {"openTSNE": "openTSNE", "umap": "umap-learn"}.get(module, module)
             what = "figures need" if key == "matplotlib" else f"{key} figures need"

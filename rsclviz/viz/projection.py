@@ -219,16 +219,24 @@ def _pca(x: np.ndarray, dim: int) -> np.ndarray:
     return y
 
 
-def _umap(x: np.ndarray, dim: int, seed: int, params: dict[str, Any], root: Path) -> np.ndarray:
-    if not os.environ.get("NUMBA_CACHE_DIR"):
-        os.environ["NUMBA_CACHE_DIR"] = str(root / "numba")
-        if "numba" in sys.modules:  # numba reads its config at import: make it see the new dir
-            try:
-                from numba.core import config
+def use_numba_cache(root: Path | None = None) -> None:
+    """Point numba's compiled-code cache at `<root>/numba` (root: `cache_dir()`) unless
+    NUMBA_CACHE_DIR is already set; numba reads it at import, so this re-reads numba's config
+    when numba is already imported."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    os.environ["NUMBA_CACHE_DIR"] = str((cache_dir() if root is None else root) / "numba")
+    if "numba" in sys.modules:
+        try:
+            from numba.core import config
 
-                config.reload_config()
-            except Exception:  # pragma: no cover - a numba without reload_config
-                pass
+            config.reload_config()
+        except Exception:  # pragma: no cover - a numba without reload_config
+            pass
+
+
+def _umap(x: np.ndarray, dim: int, seed: int, params: dict[str, Any], root: Path) -> np.ndarray:
+    use_numba_cache(root)
     import warnings
 
     with warnings.catch_warnings():  # "Tensorflow not installed; ParametricUMAP unavailable"
