@@ -42,6 +42,22 @@ def test_object_labels_agree_with_where_the_expert_holds_the_gripper(task, obj, 
     assert err.max() < tol, (task, err.max())
 
 
+def test_the_pose_bank_is_kept_per_process_and_cannot_be_changed_through_a_caller():
+    from rsclviz.sim.annotated import TASKS, pose_bank
+
+    pose_bank.cache_clear()
+    a = pose_bank("reach", 1, 0)
+    assert pose_bank("reach", 1, 0) is a and pose_bank.cache_info().hits == 1
+    assert pose_bank("reach", 1, 1) is not a
+    with pytest.raises(ValueError, match="read-only"):
+        a[0].joints[0] = 1.0
+    # the same frames as the rollout it simulates, recomputed
+    seed = int(np.random.SeedSequence([0, 0xBA4C, TASKS.index("reach")]).generate_state(1, np.uint32)[0])
+    f = simulate("reach", SEED_BASE + seed).features
+    assert np.array_equal(np.stack([p.joints for p in a]), f["observation.joints"])
+    assert not a[0].moved
+
+
 def test_annotated_frames_are_deterministic_and_outside_every_dataset_seed():
     a = annotated_frames(3, image_size=16, per_scene=3, per_view=1, bank_rollouts=1, workers=1)
     b = annotated_frames(3, image_size=16, per_scene=3, per_view=1, bank_rollouts=1, workers=2)  # 3 jobs
@@ -111,21 +127,23 @@ def test_relayout_draws_what_a_view_built_for_that_layout_draws(task):
     assert any(not np.array_equal(z[c], y[c]) for c in z)    # and the layouts do look different
 
 
-def _generated(tmp_path):
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    """3 generated episodes (one per task, 32 px), shared: pre-training only reads them."""
     from rsclviz.sim.generate import generate
     from rsclviz.sim.plan import make_args
 
-    data = tmp_path / "data"
+    data = tmp_path_factory.mktemp("generated") / "data"
     generate(data, make_args(preset=None, episodes=3, tasks=None, families=None, image_size=32, seed=0,
                              replay_from=None), workers=1, progress=False)
     return data
 
 
-def test_grounding_backbone_learns_object_positions_and_keeps_its_head(tmp_path):
+def test_grounding_backbone_learns_object_positions_and_keeps_its_head(tmp_path, generated):
     from rsclviz.model.backbone import load_backbone
     from rsclviz.train.pretrain import HEAD, image_features, load_head, pretrain_backbone
 
-    data = _generated(tmp_path)
+    data = generated
     s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=150, batch_size=32, scenes=6,
                           objective="grounding", workers=1, progress=False)
     assert s["objective"] == "grounding" and s["tasks"] == ["open_door", "pick_place", "reach"]
@@ -140,11 +158,11 @@ def test_grounding_backbone_learns_object_positions_and_keeps_its_head(tmp_path)
     assert p.shape == (2, LABEL_DIM) and torch.isfinite(p).all()
 
 
-def test_grounding_with_keypoints_and_detection_scores_only_the_cell_tokens(tmp_path):
+def test_grounding_with_keypoints_and_detection_scores_only_the_cell_tokens(tmp_path, generated):
     from rsclviz.model.backbone import load_backbone
     from rsclviz.train.pretrain import HEAD, image_features, load_head, pretrain_backbone
 
-    data = _generated(tmp_path)
+    data = generated
     s = pretrain_backbone(data, tmp_path / "bb", size="tiny", steps=10, batch_size=8, scenes=6,
                           objective="grounding", workers=1, progress=False, keypoints=4, detect=1.0)
     assert s["heldout_scenes"] == 1 and s["heldout_detection_px"] and s["heldout_error"]
@@ -234,10 +252,10 @@ def test_keypoint_maps_trained_to_the_cell_targets_soft_argmax_to_the_object():
     assert torch.allclose((kp + 1) / 2, uv, atol=1e-9)
 
 
-def test_grounding_with_located_keypoints_reports_their_pixel_error(tmp_path):
+def test_grounding_with_located_keypoints_reports_their_pixel_error(tmp_path, generated):
     from rsclviz.train.pretrain import pretrain_backbone
 
-    data = _generated(tmp_path)
+    data = generated
     with pytest.raises(RsclvizError, match="needs keypoints >= 4"):
         pretrain_backbone(data, tmp_path / "bb", size="tiny", objective="grounding", progress=False,
                           keypoints=3, locate=1.0)
@@ -266,11 +284,11 @@ def test_grounding_with_located_keypoints_reports_their_pixel_error(tmp_path):
     assert head(image_features(bb, x)).shape == (2, LABEL_DIM)
 
 
-def test_image_size_is_a_pretraining_option_the_saved_backbone_keeps(tmp_path):
+def test_image_size_is_a_pretraining_option_the_saved_backbone_keeps(tmp_path, generated):
     from rsclviz.model.backbone import load_backbone
     from rsclviz.train.pretrain import pretrain_backbone
 
-    data = _generated(tmp_path)
+    data = generated
     with pytest.raises(RsclvizError, match="image_size must be"):
         pretrain_backbone(data, tmp_path / "bb", size="tiny", objective="grounding", progress=False,
                           image_size=4)

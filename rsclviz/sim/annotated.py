@@ -23,6 +23,7 @@ pick-place target xy | door handle xyz (it swings with the door).
 
 from __future__ import annotations
 
+import functools
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -153,16 +154,27 @@ class _Pose:
     moved: bool
 
 
-def pose_bank(task: str, rollouts: int, seed: int) -> list[_Pose]:
-    """Every frame of `rollouts` simulated expert rollouts of `task` (seeds no dataset uses)."""
+@functools.lru_cache(maxsize=16)
+def pose_bank(task: str, rollouts: int, seed: int) -> tuple[_Pose, ...]:
+    """Every frame of `rollouts` simulated expert rollouts of `task` (seeds no dataset uses).
+
+    Kept per process (a pure function of its arguments, its arrays read-only): simulating the
+    default 24 rollouts per task is ~5 s on a 2-core machine, paid again by every pre-training
+    in one process otherwise (the analyses' sweeps, the tests)."""
     seeds = np.random.SeedSequence([int(seed), 0xBA4C, TASKS.index(task)]).generate_state(rollouts, np.uint32)
     out = []
     for s in seeds:
         f = simulate(task, SEED_BASE + int(s)).features
         env = f["observation.environment_state"]
         moved = np.abs(env - env[0]).max(1) > 1e-4
-        out += [_Pose(j, e, bool(m)) for j, e, m in zip(f["observation.joints"], env, moved)]
-    return out
+        out += [_Pose(_frozen(j), _frozen(e), bool(m)) for j, e, m in zip(f["observation.joints"], env, moved)]
+    return tuple(out)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a)            # its own copy, not a view into the rollout's arrays
+    a.setflags(write=False)
+    return a
 
 
 @dataclass(frozen=True)
