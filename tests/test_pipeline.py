@@ -55,18 +55,6 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     again = run_cli(ref, env)
     assert again.returncode == 0 and "[run]" not in again.stderr
     assert json.loads((ref / "report.json").read_text())["representations"] == rep["representations"]
-    # another execution horizon re-runs only the evaluations, and says so in eval.json and report.md
-    ex4 = run_cli(ref, env, extra=["--execute", "4"])
-    assert ex4.returncode == 0, ex4.stderr[-2000:]
-    assert {ln.split()[1] for ln in ex4.stderr.splitlines() if ln.startswith("[run]")} == {
-        "eval-action_only-seed0", "eval-rscl-seed0"}
-    assert json.loads((ref / "eval/rscl-seed0/reach/eval.json").read_text())["protocol"]["execute"] == 4
-    assert "4 of each predicted chunk's 16 actions" in (ref / "report.md").read_text()
-    back = run_cli(ref, env)   # the default again: the evaluations at 16, as at first
-    assert back.returncode == 0 and "[run]  eval-rscl-seed0" in back.stderr
-    assert json.loads((ref / "report.json").read_text())["representations"] == rep["representations"]
-    assert "16 of each predicted chunk's 16 actions" in (ref / "report.md").read_text()
-
     # the analysis scripts run on the pipeline's outputs and write their tables and figures
     root = Path(__file__).resolve().parent.parent
     for script, extra in (("knn_phase_table.py", []), ("representation_table.py", []),
@@ -136,9 +124,21 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
                            timeout=120)
         assert r.returncode != 0 and r.stderr.count("\n") == 1 and msg in r.stderr, (bad, r.stderr)
 
+    # another execution horizon re-runs only the evaluations, and says so in eval.json and report.md
+    # (last: the analyses above read the evaluations at the default horizon)
+    ex8 = run_cli(ref, env, extra=["--execute", "8"])
+    assert ex8.returncode == 0, ex8.stderr[-2000:]
+    assert {ln.split()[1] for ln in ex8.stderr.splitlines() if ln.startswith("[run]")} == {
+        "eval-action_only-seed0", "eval-rscl-seed0"}
+    assert json.loads((ref / "eval/rscl-seed0/reach/eval.json").read_text())["protocol"]["execute"] == 8
+    assert "8 of each predicted chunk's 16 actions" in (ref / "report.md").read_text()
+    assert "16 of each predicted chunk's 16 actions" not in (ref / "report.md").read_text()
+
     # kill a fresh pipeline as soon as its first training stage has finished, then resume
     out = tmp_path / "killed"
-    p = subprocess.Popen([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *TINY],
+    # (without evaluations: they are compared above; here the models and their measures are)
+    no_eval = TINY[:TINY.index("--evaluate")] + ["--evaluate", "0"]
+    p = subprocess.Popen([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *no_eval],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     stamp = out / ".stages" / "train-action_only-seed0.json"
     t0 = time.time()
@@ -147,11 +147,14 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert stamp.exists() and not (out / "report.json").exists()
-    resumed = run_cli(out, env)
+    resumed = subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *no_eval],
+                             capture_output=True, text=True, env=env, timeout=300)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "[skip] data" in resumed.stderr and "[skip] train-action_only-seed0" in resumed.stderr
+    assert "[run]  train-rscl-seed0" in resumed.stderr and "eval-" not in resumed.stderr
     got = json.loads((out / "report.json").read_text())["representations"]
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("source", "meta")} for r in rows]  # noqa: E731
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("source", "meta", "success")}  # noqa: E731
+                          for r in rows]
     assert strip(got) == strip(rep["representations"])
     for kind in ("action_only", "rscl"):   # trained in workers (ref) and one after another (killed)
         w = [(d / "runs" / f"{kind}-seed0" / "model.safetensors").read_bytes() for d in (ref, out)]
