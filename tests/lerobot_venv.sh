@@ -7,7 +7,9 @@
 #  3. tests/lerobot_check.py: lerobot reads rsclviz-written datasets frame for frame;
 #  4. tests/lerobot_policy_check.py: ACT and Diffusion trained by lerobot-train, then rsclviz
 #     analyze / extract on their checkpoints (complete reports, embeddings equal to lerobot's API).
-# LEROBOT_VENV=DIR reuses an existing venv that already has lerobot 0.4.4.
+# LEROBOT_VENV=DIR reuses an existing venv that already has lerobot 0.4.4. pip runs with
+# --no-compile: byte-compiling lerobot's 8 GB (its CUDA torch) is ~1.5 min of CPU on 2 cores and
+# the check imports a small part of it (Python compiles that on first import).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 repo="$(pwd)"
@@ -16,10 +18,10 @@ mkdir -p "$work"
 venv="${LEROBOT_VENV:-$work/venv}"
 t0=$(date +%s)
 if [ ! -x "$venv/bin/python" ]; then python3 -m venv "$venv"; fi
-"$venv/bin/pip" install --quiet --disable-pip-version-check "lerobot==0.4.4" 2> >(grep -v "^WARNING: Location" >&2)
+"$venv/bin/pip" install --quiet --disable-pip-version-check --no-compile "lerobot==0.4.4" 2> >(grep -v "^WARNING: Location" >&2)
 versions() { "$venv/bin/python" -c "import importlib.metadata as m; print(*(p + '==' + m.version(p) for p in ('torch', 'rerun-sdk', 'numpy', 'lerobot')))"; }
 before="$(versions)"
-"$venv/bin/pip" install --quiet --disable-pip-version-check "$repo" 2> >(grep -v "^WARNING: Location" >&2)
+"$venv/bin/pip" install --quiet --disable-pip-version-check --no-compile "$repo" 2> >(grep -v "^WARNING: Location" >&2)
 after="$(versions)"
 echo "lerobot venv: $after; rsclviz installed beside it ($(( $(date +%s) - t0 )) s)"
 if [ "$before" != "$after" ]; then
