@@ -8,8 +8,10 @@
 #  4. tests/lerobot_policy_check.py: ACT and Diffusion trained by lerobot-train, then rsclviz
 #     analyze / extract on their checkpoints (complete reports, embeddings equal to lerobot's API).
 # LEROBOT_VENV=DIR reuses an existing venv that already has lerobot 0.4.4. pip runs with
-# --no-compile: byte-compiling lerobot's 8 GB (its CUDA torch) is ~1.5 min of CPU on 2 cores and
-# the check imports a small part of it (Python compiles that on first import).
+# --no-compile: byte-compiling lerobot's 8 GB (its CUDA torch) costs more than the check's ~20
+# processes compiling what they import (measured on a 2-core machine with
+# PYTHONDONTWRITEBYTECODE=1, where they do so each time: install 219 s against 375, the checks
+# 557 s against 469).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 repo="$(pwd)"
