@@ -62,7 +62,6 @@ def require_figure_dependencies(methods: tuple[str, ...]) -> None:
     catches the usual broken install, a numba too old for the installed numpy."""
     import importlib
     import importlib.util
-    import sys
 
     wanted = ["matplotlib"] + [m for m in methods if m in FIGURE_MODULES]
     for key in wanted:
@@ -71,8 +70,7 @@ def require_figure_dependencies(methods: tuple[str, ...]) -> None:
             if key == "umap":
                 use_numba_cache()   # before numba's first import: it reads the directory then
                 for name in ("umap", "pynndescent"):
-                    if not (sys.modules[name] is not None if name in sys.modules
-                            else importlib.util.find_spec(name) is not None):
+                    if importlib.util.find_spec(name) is None:   # also None in sys.modules
                         raise ImportError(f"No module named {name!r}")
                 importlib.import_module("numba")
             else:
