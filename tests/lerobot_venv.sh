@@ -8,11 +8,14 @@
 #  4. tests/lerobot_policy_check.py: ACT and Diffusion trained by lerobot-train, then rsclviz
 #     analyze / extract on their checkpoints (complete reports, embeddings equal to lerobot's API).
 # LEROBOT_VENV=DIR reuses an existing venv that already has lerobot 0.4.4. pip runs with
-# --no-compile: byte-compiling lerobot's 8 GB (its CUDA torch) costs more than the check's ~20
-# processes compiling what they import (measured on a 2-core machine with
-# PYTHONDONTWRITEBYTECODE=1, where they do so each time: install 219 s against 375, the checks
-# 557 s against 469).
+# --no-compile: byte-compiling all of lerobot's 8 GB (its CUDA torch) at install costs more
+# (install 219 s against 375 on a 2-core machine) than compiling, once, what the check's ~15
+# processes import. "Once" needs bytecode writes allowed: where PYTHONDONTWRITEBYTECODE is set, as
+# on these machines, every process compiled torch and lerobot from source again (each rsclviz
+# command took 37-58 s, 37 s for one that only fails on a bad option; an import of torch and
+# lerobot 22 s each time against 8 s once cached), so it is unset here, for this venv only.
 set -euo pipefail
+unset PYTHONDONTWRITEBYTECODE
 cd "$(dirname "$0")/.."
 repo="$(pwd)"
 work="${1:-$(mktemp -d)}"
