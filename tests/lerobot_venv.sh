@@ -13,7 +13,7 @@
 # processes import. "Once" needs bytecode writes allowed: where PYTHONDONTWRITEBYTECODE is set, as
 # on these machines, every process compiled torch and lerobot from source again (each rsclviz
 # command took 37-58 s, 37 s for one that only fails on a bad option; an import of torch and
-# lerobot 22 s each time against 8 s once cached), so it is unset here, for this venv only.
+# lerobot 22 s each time against 8 s once cached), so this script unsets it for its own processes.
 set -euo pipefail
 unset PYTHONDONTWRITEBYTECODE
 cd "$(dirname "$0")/.."
