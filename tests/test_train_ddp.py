@@ -31,7 +31,7 @@ def test_two_ranks_match_one_process(tmp_path, rscl, data_and_backbone, free_por
            str(free_port()), "-m", "rsclviz", "train", "--data", str(data), "--backbone", str(bb),
            "--out", str(tmp_path / "ddp"), "--size", "tiny", "--steps", "2", "--batch-size", "64",
            "--rscl" if rscl else "--no-rscl", "--no-progress"]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)   # a hang guard (the suite may run at low priority, .ci/run)
     assert p.returncode == 0, p.stderr[-2000:]
     ddp = json.loads((tmp_path / "ddp" / "summary.json").read_text())
     assert ddp["world"] == 2
