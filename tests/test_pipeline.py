@@ -17,9 +17,12 @@ TINY = ["--size", "tiny", "--episodes", "8", "--tasks", "reach,open_door", "--im
         "--steps", "6", "--pretrain-steps", "3", "--projections", "pca", "--evaluate", "1"]
 
 
-# Timeouts here only stop a hung run: .ci/run gives the suite a lower priority beside the LeRobot
-# check, where a step that takes 80 s alone can take 3x as long
-def run_cli(out: Path, env: dict, timeout: int = 900, extra: tuple = ()) -> subprocess.CompletedProcess:
+# Every timeout here only stops a hung run: .ci/run gives the suite a lower priority beside the
+# LeRobot check, where a step that takes 80 s alone can take 3x as long
+HANG_S = 900
+
+
+def run_cli(out: Path, env: dict, timeout: int = HANG_S, extra: tuple = ()) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *TINY, *extra],
                           capture_output=True, text=True, env=env, timeout=timeout)
 
@@ -66,7 +69,7 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
                           ("learning_curve.py", ["--episodes", "1", "--tasks", "reach", "--workers", "1"])):
         r = subprocess.run([sys.executable, str(root / "analyses" / script), "--run", str(ref),
                             "--out", str(tmp_path / "analyses"), *extra],
-                           capture_output=True, text=True, env=env, timeout=900)
+                           capture_output=True, text=True, env=env, timeout=HANG_S)
         assert r.returncode == 0, (script, r.stderr[-2000:])
     table = (tmp_path / "analyses" / "knn_phase_table.md").read_text()
     assert "| RS-CL |" in table and "paper" in table
@@ -82,7 +85,7 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
 
     # a second RS-CL reduction adds one model per seed: the others' stages are reused
     both = subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(ref), *TINY,
-                           "--rscl-reductions", "mean,sum"], capture_output=True, text=True, env=env, timeout=900)
+                           "--rscl-reductions", "mean,sum"], capture_output=True, text=True, env=env, timeout=HANG_S)
     assert both.returncode == 0, both.stderr[-2000:]
     assert "[skip] train-rscl-seed0" in both.stderr and "[run]  train-rscl_sum-seed0" in both.stderr
     assert "[run]  extract-rscl-seed0" not in both.stderr and "[run]  eval-rscl_sum-seed0" in both.stderr
@@ -97,7 +100,7 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     assert rep2["representations"][3]["success"]["episodes"] == 2
     assert "| RS-CL (sum over anchors) |" in (ref / "report.md").read_text()
     r = subprocess.run([sys.executable, str(root / "analyses" / "rscl_seeds.py"), "--run", str(ref),
-                        "--out", str(tmp_path / "analyses")], capture_output=True, text=True, env=env, timeout=900)
+                        "--out", str(tmp_path / "analyses")], capture_output=True, text=True, env=env, timeout=HANG_S)
     assert r.returncode == 0, r.stderr[-2000:]
     seeds_json = json.loads((tmp_path / "analyses" / "rscl_seeds.json").read_text())
     assert list(seeds_json["models"]) == ["action_only", "rscl", "rscl_sum"]
@@ -109,7 +112,7 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
     # success against the execution horizon: E = 16 is the pipeline's own evaluation, reused
     r = subprocess.run([sys.executable, str(root / "analyses" / "execute_horizon.py"), "--run", str(ref),
                         "--out", str(tmp_path / "analyses"), "--execute", "16,8", "--episodes", "1",
-                        "--tasks", "reach", "--workers", "1"], capture_output=True, text=True, env=env, timeout=900)
+                        "--tasks", "reach", "--workers", "1"], capture_output=True, text=True, env=env, timeout=HANG_S)
     assert r.returncode == 0, r.stderr[-2000:]
     written = tmp_path / "analyses" / "execute_horizon"
     assert sorted(p.relative_to(written).as_posix() for p in written.rglob("eval.json")) == [
@@ -144,13 +147,13 @@ def test_pipeline_killed_then_resumed_matches_uninterrupted(tmp_path, env):
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     stamp = out / ".stages" / "train-action_only-seed0.json"
     t0 = time.time()
-    while not stamp.exists() and p.poll() is None and time.time() - t0 < 900:
+    while not stamp.exists() and p.poll() is None and time.time() - t0 < HANG_S:
         time.sleep(0.2)
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert stamp.exists() and not (out / "report.json").exists()
     resumed = subprocess.run([sys.executable, "-m", "rsclviz", "pipeline", "--out", str(out), *no_eval],
-                             capture_output=True, text=True, env=env, timeout=900)
+                             capture_output=True, text=True, env=env, timeout=HANG_S)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "[skip] data" in resumed.stderr and "[skip] train-action_only-seed0" in resumed.stderr
     assert "[run]  train-rscl-seed0" in resumed.stderr and "eval-" not in resumed.stderr
