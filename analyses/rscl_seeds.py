@@ -14,6 +14,9 @@ listing the same kinds of model; rows are named from each checkpoint's config), 
     rsclviz analyze AO_S RSCL_S --data D --out AN_S
     python analyses/rscl_seeds.py --analyze AN_0 AN_1 AN_2 --execute 16,4
 
+(or one output per seed and model: `rsclviz analyze AO_S --data D --out ANAO_S`, then
+`--analyze ANAO_0 ANRS_0 ...`; with `--layer projector` / `summary` the table is of z / w)
+
 and writes `rscl_seeds.md` / `rscl_seeds.json`:
 - the representation table, mean +- sd over seeds (scene and task-progress KNN accuracy, CKNNA with
   every neighbour and CKNNA with same-episode neighbours excluded);
@@ -204,52 +207,100 @@ def _kind_of(checkpoint: Path) -> tuple[str, str, int]:
     return kind, title, int(cfg["seed"])
 
 
+MODEL_LAYERS = ("adapter", "projector", "summary")   # the layers of a model's own rows (not the backbone's)
+
+
+def _kind_rank(kind: str) -> int:
+    """Where a model kind goes in tables: action-only first, then the RS-CL reductions."""
+    from rsclviz.pipeline import ACTION_ONLY, RSCL_MODELS
+
+    order = [ACTION_ONLY[0]] + [k for k, _, _ in RSCL_MODELS.values()]
+    return order.index(kind) if kind in order else len(order)
+
+
+def _row_key(row: dict, after_models: bool) -> tuple[int, str, str]:
+    """Where a row of a seed's merged report goes, and what it is: (group, kind or name, layer).
+    Group 1: the models' own rows, action-only first; 0 and 2: the reference rows that come before
+    (the backbone) and after (the state) the model rows in their analyze output."""
+    meta = row.get("meta") or {}
+    layer = meta.get("layer")
+    if layer in MODEL_LAYERS and meta.get("checkpoint"):
+        kind = _kind_of(Path(meta["checkpoint"]))[0]
+        return (1, f"{_kind_rank(kind)}:{kind}", layer)
+    return (2 if after_models else 0, row["name"], layer or "")
+
+
+def _main_values(row: dict) -> list[float]:
+    """A row's scene and task-progress accuracy, CKNNA and cross-episode CKNNA (nan where absent)."""
+    ck = row.get("cknna") or {}
+    entries = (row.get("scene_accuracy"), row.get("phase_accuracy"), ck, ck.get("cross_episode"))
+    return [float(e["value"]) if e and e.get("value") is not None else float("nan") for e in entries]
+
+
 def analyze_models(dirs: list[Path]) -> tuple[dict, list[int], list[Model]]:
-    """The models of per-seed `rsclviz analyze CKPT...` outputs, one directory per training seed,
-    each listing the same kinds of checkpoint in the same order. Every checkpoint row is renamed
-    to its model's title; its evaluations are the run's own subdirectories holding an eval.json
-    (`rsclviz evaluate RUN ... --out RUN/<name>`). Returns the report aggregated over seeds
+    """The models of `rsclviz analyze CKPT...` outputs of hand-trained checkpoints: one output per
+    training seed listing every model, or several per seed (e.g. one per model: every measure of a
+    row depends only on that row and the state, so one-model reports give the rows a joint one
+    does); a reference row (backbone, state) given twice for a seed is taken from the first. Every
+    seed must end with the same rows. A model's rows may be of any of its layers (adapter h,
+    `--layer projector` z, `--layer summary` w); each is renamed to its model's title (", <layer>"
+    added for z and w), and rows are put in one order: backbone, action-only, RS-CL models, the
+    rest. A model's evaluations are its run's own subdirectories holding an eval.json (`rsclviz
+    evaluate RUN ... --out RUN/<name>`). Returns the report aggregated over seeds
     (`rsclviz.pipeline.aggregate_seeds`: mean, sd and per-seed values)."""
     from rsclviz.pipeline import aggregate_seeds
 
     per_seed: dict[int, dict] = {}
-    first: tuple[str, ...] | None = None   # the first output's rows: every other must list the same
+    rows_of: dict[int, dict[tuple, dict]] = {}
     found: dict[str, tuple[str, dict[int, Path]]] = {}
     for d in dirs:
         rep = load_report(d)
-        sig, seeds = [], set()
+        keyed, seeds = [], set()
         for row in rep["representations"]:
-            meta = row.get("meta") or {}
-            if meta.get("layer") == "adapter" and meta.get("checkpoint"):
-                ckpt = Path(meta["checkpoint"])
-                kind, row["name"], seed = _kind_of(ckpt)
+            key = _row_key(row, after_models=bool(seeds))
+            if key[0] == 1:
+                ckpt = Path(row["meta"]["checkpoint"])
+                kind, title, seed = _kind_of(ckpt)
+                row["name"] = title if key[2] == "adapter" else f"{title}, {key[2]}"
                 seeds.add(seed)
-                found.setdefault(kind, (row["name"], {}))[1][seed] = ckpt
-                sig.append(kind)
-            else:
-                sig.append(row["name"])
+                found.setdefault(kind, (title, {}))[1][seed] = ckpt
+            keyed.append((key, row))
         if len(seeds) != 1:
             sys.exit(f"{d}: its checkpoints come from training seeds {sorted(seeds)}; give one "
-                     "analyze output per training seed")
+                     "analyze output per training seed and model")
         seed = seeds.pop()
-        if seed in per_seed:
-            sys.exit(f"{d}: a second analyze output for training seed {seed}")
-        if first is not None and tuple(sig) != first:
-            sys.exit(f"{d}: its rows {sig} differ from those of {dirs[0]} {list(first)}")
-        first = first or tuple(sig)
-        per_seed[seed] = rep
+        merged = rows_of.setdefault(seed, {})
+        for key, row in keyed:
+            if key in merged and key[0] == 1:
+                sys.exit(f"{d}: a second analyze output for training seed {seed} with the row "
+                         f"{row['name']!r}")
+            if key in merged and not np.allclose(_main_values(merged[key]), _main_values(row), equal_nan=True):
+                sys.exit(f"{d}: its row {row['name']!r} differs from the same row of an earlier output "
+                         f"for training seed {seed} (another dataset, stride or backbone?)")
+            merged.setdefault(key, row)
+        per_seed.setdefault(seed, rep)
+    first: tuple | None = None
+    for seed in sorted(rows_of):
+        keys = tuple(sorted(rows_of[seed]))
+        if first is not None and keys != first:
+            ref = min(rows_of)
+            sys.exit(f"training seed {seed}: its rows {[rows_of[seed][k]['name'] for k in keys]} differ "
+                     f"from those of seed {ref} {[rows_of[ref][k]['name'] for k in first]}")
+        first = first or keys
+        per_seed[seed] = {**per_seed[seed], "representations": [rows_of[seed][k] for k in keys]}
     seeds = sorted(per_seed)
     rep = per_seed[seeds[0]] if len(seeds) == 1 else aggregate_seeds(per_seed)
     rep["seeds"] = seeds
-    models = [Model(kind, title, runs, _read_evals(runs)) for kind, (title, runs) in found.items()]
+    models = [Model(kind, title, runs, _read_evals(runs)) for kind, (title, runs) in
+              sorted(found.items(), key=lambda kv: _kind_rank(kv[0]))]
     return rep, seeds, models
 
 
 def main() -> None:
     ap = parser(__doc__)
     ap.add_argument("--analyze", type=Path, nargs="+",
-                    help="instead of --run: per-seed `rsclviz analyze` outputs of trained checkpoints, "
-                         "one per training seed; the evaluations are read from each run's subdirectories")
+                    help="instead of --run: `rsclviz analyze` outputs of trained checkpoints, one per training "
+                         "seed or one per seed and model; the evaluations are read from each run's subdirectories")
     ap.add_argument("--execute", default="",
                     help="comma list of execution horizons E to tabulate (default: every one evaluated)")
     args = ap.parse_args()

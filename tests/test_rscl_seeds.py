@@ -69,15 +69,16 @@ def _hand_run(root: Path, name: str, seed: int, rscl: bool, reduction: str, eval
     return run
 
 
-def _analyze_report(root: Path, name: str, rows: list[tuple[str, Path | None, float]]) -> Path:
-    """An `rsclviz analyze` output: report.json with one row per (name, checkpoint or None, value)."""
+def _analyze_report(root: Path, name: str, rows: list[tuple[str, Path | None, float]], layer: str = "adapter") -> Path:
+    """An `rsclviz analyze` output: report.json with one row per (name, checkpoint or None, value);
+    the checkpoint rows at `layer`."""
     import json
 
     d = root / name
     d.mkdir()
     reps = []
     for row_name, ckpt, v in rows:
-        meta = {"layer": "adapter", "checkpoint": str(ckpt), "stride": 16} if ckpt else {"stride": 16}
+        meta = {"layer": layer, "checkpoint": str(ckpt), "stride": 16} if ckpt else {"stride": 16}
         reps.append({"name": row_name, "meta": meta, "n_episodes": 8, "scene_accuracy": {"value": v},
                      "phase_accuracy": {"value": v / 2},
                      "cknna": {"value": v / 4, "cross_episode": {"value": v / 8}}})
@@ -123,6 +124,49 @@ def test_hand_trained_reports_must_be_one_per_seed_with_the_same_rows(tmp_path):
         analyze_models([both, short])
     with pytest.raises(SystemExit, match=r"training seeds \[0, 1\]"):
         analyze_models([mixed])
+
+
+def test_one_model_outputs_of_a_seed_merge_into_the_joint_table(tmp_path):
+    # seed 0 analyzed one model at a time (each output with its own copy of the state row), seed 1
+    # jointly with the RS-CL model listed first: the same table, rows in one order
+    from rscl_seeds import analyze_models
+
+    runs = {(s, rs): _hand_run(tmp_path, f"{'rs' if rs else 'ao'}{s}", s, rs, "mean", {("reach", 4): 2 + s + rs})
+            for s in (0, 1) for rs in (False, True)}
+    state = ("ground-truth proprioceptive state", None, 0.9)
+    dirs = [_analyze_report(tmp_path, "an_ao0", [("x", runs[0, False], 0.4), state]),
+            _analyze_report(tmp_path, "an_rs0", [("y", runs[0, True], 0.6), state]),
+            _analyze_report(tmp_path, "an1", [("z", runs[1, True], 0.8), ("w", runs[1, False], 0.2), state])]
+    rep, seeds, models = analyze_models(dirs)
+    assert seeds == [0, 1] and [m.kind for m in models] == ["action_only", "rscl"]
+    assert [r["name"] for r in rep["representations"]] == ["action prediction only", "RS-CL",
+                                                           "ground-truth proprioceptive state"]
+    assert [r[1] for r in representation_rows(rep, 2)] == ["30.0 ± 14.1", "70.0 ± 14.1", "90.0 ± 0.0"]
+    assert success_cells(models[1].evals[4], ["reach"])[0].endswith("(seeds: 3, 4)")
+    # the same model twice for a seed, or a reference row that differs between a seed's outputs
+    again = _analyze_report(tmp_path, "again", [("x", runs[0, False], 0.5)])
+    with pytest.raises(SystemExit, match="a second analyze output for training seed 0 with the row"):
+        analyze_models([dirs[0], again])
+    other = _analyze_report(tmp_path, "other", [("y", runs[0, True], 0.6), (state[0], None, 0.7)])
+    with pytest.raises(SystemExit, match="differs from the same row of an earlier output for training seed 0"):
+        analyze_models([dirs[0], other])
+    # a seed missing a model another seed has
+    with pytest.raises(SystemExit, match=r"training seed 1: its rows .* differ from those of seed 0"):
+        analyze_models([dirs[0], dirs[1], _analyze_report(tmp_path, "an_ao1", [("w", runs[1, False], 0.2), state])])
+
+
+def test_projector_and_summary_rows_are_named_by_layer(tmp_path):
+    from rscl_seeds import analyze_models
+
+    a0 = _hand_run(tmp_path, "a0", 0, False, "mean", {})
+    r0 = _hand_run(tmp_path, "r0", 0, True, "sum", {})
+    rep, _, models = analyze_models([_analyze_report(tmp_path, "z", [("r", r0, 0.3), ("a", a0, 0.1)], layer="projector")])
+    assert [r["name"] for r in rep["representations"]] == ["action prediction only, projector",
+                                                           "RS-CL (sum over anchors), projector"]
+    # a backbone row read from a checkpoint is a reference, not a model
+    bb = _analyze_report(tmp_path, "bb", [("pre-trained backbone", a0, 0.5)], layer="backbone")
+    with pytest.raises(SystemExit, match=r"training seeds \[\]"):
+        analyze_models([bb])
 
 
 def test_two_evaluations_of_one_task_and_horizon_are_refused(tmp_path):
