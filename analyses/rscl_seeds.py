@@ -218,16 +218,12 @@ def _kind_rank(kind: str) -> int:
     return order.index(kind) if kind in order else len(order)
 
 
-def _row_key(row: dict, after_models: bool) -> tuple[int, str, str]:
-    """Where a row of a seed's merged report goes, and what it is: (group, kind or name, layer).
-    Group 1: the models' own rows, action-only first; 0 and 2: the reference rows that come before
-    (the backbone) and after (the state) the model rows in their analyze output."""
+def _model_row(row: dict) -> tuple[Path, str] | None:
+    """(checkpoint, layer) of a model's own row; None for a reference row (backbone, state)."""
     meta = row.get("meta") or {}
-    layer = meta.get("layer")
-    if layer in MODEL_LAYERS and meta.get("checkpoint"):
-        kind = _kind_of(Path(meta["checkpoint"]))[0]
-        return (1, f"{_kind_rank(kind)}:{kind}", layer)
-    return (2 if after_models else 0, row["name"], layer or "")
+    if meta.get("layer") in MODEL_LAYERS and meta.get("checkpoint"):
+        return Path(meta["checkpoint"]), meta["layer"]
+    return None
 
 
 def _main_values(row: dict) -> list[float]:
@@ -257,11 +253,17 @@ def analyze_models(dirs: list[Path]) -> tuple[dict, list[int], list[Model]]:
         rep = load_report(d)
         keyed, seeds = [], set()
         for row in rep["representations"]:
-            key = _row_key(row, after_models=bool(seeds))
-            if key[0] == 1:
-                ckpt = Path(row["meta"]["checkpoint"])
+            # where the row goes in the merged table: (group, rank, kind or name, layer); group 1 the
+            # models' own rows, action-only first; 0 / 2 the reference rows before (the backbone)
+            # and after (the state) the model rows of their output
+            model = _model_row(row)
+            if model is None:
+                key = (2 if seeds else 0, 0, row["name"], (row.get("meta") or {}).get("layer") or "")
+            else:
+                ckpt, layer = model
                 kind, title, seed = _kind_of(ckpt)
-                row["name"] = title if key[2] == "adapter" else f"{title}, {key[2]}"
+                key = (1, _kind_rank(kind), kind, layer)
+                row["name"] = title if layer == "adapter" else f"{title}, {layer}"
                 seeds.add(seed)
                 found.setdefault(kind, (title, {}))[1][seed] = ckpt
             keyed.append((key, row))
